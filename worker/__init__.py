@@ -1,0 +1,1 @@
+"""Simulation worker: runs batched TA-DiT denoising jobs from a queue (SQLite or Redis Streams)."""

@@ -1,0 +1,97 @@
+"""The ``worlddrive`` command line.
+
+Each part of the project registers its own sub-commands: a module listed in ``COMMAND_MODULES``
+exposes ``register(cli: CommandLine)``, adds its parsers there and imports anything heavy only
+inside its handlers, so ``worlddrive --help`` stays fast. Handlers receive the parsed
+``argparse.Namespace`` and return an exit code (or None for 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+# Modules that add sub-commands, in the order they appear in --help.
+COMMAND_MODULES: tuple[str, ...] = (
+    "model.bench",  # bench model
+    "model.evaluation.cli",  # eval baselines
+    "service.cli",  # serve, bench plan
+    "worker.cli",  # worker, bench simulate
+)
+
+# Command groups: `worlddrive <group> <command>`.
+GROUPS: dict[str, str] = {
+    "bench": "latency and throughput benchmarks",
+    "eval": "evaluation on the procedural benchmark",
+    "train": "training phases of the curriculum",
+}
+
+
+class CommandLine:
+    """The root parser plus its groups, handed to every module's ``register``."""
+
+    def __init__(self) -> None:
+        self.parser = argparse.ArgumentParser(
+            prog="worlddrive", description="WorldDrive: world-model planning, served."
+        )
+        self._root = self.parser.add_subparsers(dest="command", metavar="COMMAND")
+        self._groups: dict[str, argparse._SubParsersAction] = {}
+        for name, help_text in GROUPS.items():
+            group_parser = self._root.add_parser(name, help=help_text)
+            self._groups[name] = group_parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+            group_parser.set_defaults(handler=_print_help(group_parser))
+
+    def add_command(
+        self,
+        name: str,
+        help: str,
+        handler: Callable[[argparse.Namespace], int | None],
+        group: str | None = None,
+    ) -> argparse.ArgumentParser:
+        """Add ``worlddrive [group] name``; returns its parser for the caller's arguments."""
+        if group is not None and group not in self._groups:
+            raise ValueError(f"unknown command group {group!r}; expected one of {sorted(self._groups)}")
+        subparsers = self._root if group is None else self._groups[group]
+        parser = subparsers.add_parser(name, help=help, description=help)
+        parser.set_defaults(handler=handler)
+        return parser
+
+
+def _print_help(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace], int]:
+    def handler(_: argparse.Namespace) -> int:
+        parser.print_help()
+        return 2
+
+    return handler
+
+
+def build_cli() -> CommandLine:
+    """Build the parser with every available module's commands."""
+    cli = CommandLine()
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as error:
+            # A part that is not built yet simply adds no commands; a broken import inside it is an error.
+            if error.name is not None and module_name.startswith(error.name):
+                continue
+            raise
+        module.register(cli)
+    return cli
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``worlddrive`` console script."""
+    cli = build_cli()
+    args = cli.parser.parse_args(argv)
+    handler = getattr(args, "handler", None)
+    if handler is None:
+        cli.parser.print_help()
+        return 2
+    return int(handler(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
