@@ -1,0 +1,53 @@
+"""Helpers for the tests of the queue, the worker and the simulate API (imported by tests only)."""
+
+from __future__ import annotations
+
+import os
+import secrets
+
+import numpy as np
+
+from worker.jobs import SimulationInput
+
+DEFAULT_TEST_REDIS_URL = "redis://127.0.0.1:6379/15"
+
+
+def redis_test_url() -> str:
+    """WORLDDRIVE_TEST_REDIS_URL if a server answers there. Otherwise the calling test is skipped with
+    a reason, or fails when WORLDDRIVE_REQUIRE_REDIS=1 (as CI sets)."""
+    import pytest
+    import redis
+
+    url = os.environ.get("WORLDDRIVE_TEST_REDIS_URL", DEFAULT_TEST_REDIS_URL)
+    try:
+        redis.Redis.from_url(url, socket_connect_timeout=1.0).ping()
+    except redis.exceptions.RedisError as error:
+        reason = f"no Redis server at {url} ({error}); set WORLDDRIVE_TEST_REDIS_URL or start redis-server"
+        if os.environ.get("WORLDDRIVE_REQUIRE_REDIS") == "1":
+            pytest.fail(reason + " [WORLDDRIVE_REQUIRE_REDIS=1]")
+        pytest.skip(reason)
+    return url
+
+
+def unique_prefix() -> str:
+    """A key prefix no other test run uses, so tests share the Redis database safely."""
+    return f"worlddrive-test:{secrets.token_hex(6)}:"
+
+
+def delete_prefix(url: str, prefix: str) -> None:
+    """Delete every key under ``prefix``."""
+    import redis
+
+    client = redis.Redis.from_url(url)
+    keys = list(client.scan_iter(match=prefix + "*", count=1000))
+    if keys:
+        client.delete(*keys)
+    client.close()
+
+
+def sample_input(height: int, width: int, seed: int = 0) -> SimulationInput:
+    """Random history frames and a gentle straight-ahead trajectory."""
+    rng = np.random.default_rng(seed)
+    frames = rng.integers(0, 256, size=(4, height, width, 3), dtype=np.uint8)
+    trajectory = np.stack([np.linspace(1.0, 16.0, 8), np.zeros(8), np.zeros(8)], axis=1).astype(np.float32)
+    return SimulationInput(frames=frames, trajectory=trajectory)
