@@ -1,0 +1,384 @@
+"""A dynamic micro-batcher: one inference thread fed by a bounded FIFO queue.
+
+Semantics (serving-reference section 6.1):
+
+* ``submit`` is called on the event loop. Admission control happens there, at once: a full queue or a
+  predicted finish past the request's deadline raises :class:`Rejected` (the route answers 503 with
+  Retry-After) instead of queueing work that cannot be served in time.
+* The inference thread launches a batch as soon as ``max_batch_size`` requests are queued, else when
+  the oldest queued request has waited ``max_wait_s`` (or earlier, when waiting longer would make that
+  request miss its deadline). While a batch runs, the next one keeps growing in the queue.
+* Before launch, requests whose client left (their future was cancelled) are dropped, and requests
+  that can no longer finish by their deadline are shed with :class:`Rejected`.
+* ``run_batch`` returns one result (or exception) per input. If it raises for the whole batch, every
+  request is retried alone so one bad input never fails its batch-mates.
+* Batch execution time is learnt per batch size (:class:`BatchCostModel`), seeded by :meth:`calibrate`
+  which doubles as the warm-up of every batch size.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import math
+import statistics
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Generic, Protocol, TypeVar
+
+log = logging.getLogger(__name__)
+
+PayloadT = TypeVar("PayloadT")
+ResultT = TypeVar("ResultT")
+
+
+class Rejected(Exception):
+    """A request the batcher will not run. ``code`` is one of the ``REJECT_*`` constants."""
+
+    def __init__(self, code: str, reason: str) -> None:
+        super().__init__(f"{code}: {reason}")
+        self.code = code
+        self.reason = reason
+
+
+REJECT_QUEUE_FULL = "queue_full"
+REJECT_DEADLINE = "deadline_unmeetable"  # admission: the predicted finish is past the deadline
+REJECT_EXPIRED = "deadline_expired"  # at launch: it can no longer finish in time
+REJECT_NOT_ACCEPTING = "not_accepting"  # stopped or draining
+
+
+class BatchObserver(Protocol):
+    """Receives the batcher's events (the Prometheus metrics implement it)."""
+
+    def on_rejected(self, code: str) -> None: ...
+
+    def on_cancelled(self) -> None: ...
+
+    def on_batch(
+        self, size: int, queue_waits_s: Sequence[float], formation_wait_s: float, exec_s: float
+    ) -> None: ...
+
+    def on_queue_depth(self, depth: int) -> None: ...
+
+
+class BatchCostModel:
+    """Expected execution time of a batch of ``n``: a running median per size (robust to the spikes of a
+    shared CPU), and a least-squares line through the sizes seen for the others."""
+
+    def __init__(self, window: int = 31) -> None:
+        self.window = window
+        self._samples: dict[int, collections.deque[float]] = {}
+        self._median: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    def observe(self, size: int, seconds: float) -> None:
+        with self._lock:
+            samples = self._samples.setdefault(size, collections.deque(maxlen=self.window))
+            samples.append(seconds)
+            self._median[size] = statistics.median(samples)
+
+    def estimate(self, size: int) -> float:
+        """Seconds for a batch of ``size``; 0 before any observation (admission is then optimistic)."""
+        with self._lock:
+            if size in self._median:
+                return self._median[size]
+            points = sorted(self._median.items())
+        if not points:
+            return 0.0
+        if len(points) == 1:
+            ((known, seconds),) = points
+            return seconds * max(size, 1) / known if size > known else seconds
+        sizes = [float(n) for n, _ in points]
+        times = [t for _, t in points]
+        mean_n, mean_t = sum(sizes) / len(sizes), sum(times) / len(times)
+        var = sum((n - mean_n) ** 2 for n in sizes)
+        slope = sum((n - mean_n) * (t - mean_t) for n, t in zip(sizes, times, strict=True)) / var
+        return max(mean_t + slope * (size - mean_n), min(times))
+
+    def snapshot(self) -> dict[int, float]:
+        with self._lock:
+            return dict(sorted(self._median.items()))
+
+
+@dataclass(frozen=True)
+class BatchStats:
+    """How a request was served, returned beside its result."""
+
+    queue_wait_s: float  # enqueue to launch of its batch
+    exec_s: float  # its batch's run_batch call
+    batch_size: int
+
+
+@dataclass(eq=False)
+class _Pending(Generic[PayloadT, ResultT]):
+    payload: PayloadT
+    future: asyncio.Future[tuple[ResultT, BatchStats]]
+    loop: asyncio.AbstractEventLoop
+    arrival: float
+    deadline: float
+    launched_at: float = field(default=0.0)
+
+
+def _send(item: _Pending, value: object, error: BaseException | None) -> None:
+    # A closed event loop (RuntimeError) means nobody is waiting any more.
+    with contextlib.suppress(RuntimeError):
+        item.loop.call_soon_threadsafe(_deliver, item.future, value, error)
+
+
+def _deliver(future: asyncio.Future, value: object, error: BaseException | None) -> None:
+    # Runs on the event loop. Never touch a future whose client left (Ray Serve #41057).
+    if future.done():
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        future.set_result(value)
+
+
+class MicroBatcher(Generic[PayloadT, ResultT]):
+    """Batches ``submit`` calls into ``run_batch`` calls on one dedicated thread."""
+
+    def __init__(
+        self,
+        run_batch: Callable[[Sequence[PayloadT]], Sequence[ResultT | BaseException]],
+        *,
+        max_batch_size: int,
+        max_wait_s: float,
+        max_queue_size: int,
+        observer: BatchObserver | None = None,
+        cost_model: BatchCostModel | None = None,
+        name: str = "batcher",
+    ) -> None:
+        if max_batch_size < 1 or max_queue_size < 1 or max_wait_s < 0:
+            raise ValueError("max_batch_size and max_queue_size must be >= 1 and max_wait_s >= 0")
+        self.run_batch = run_batch
+        self.max_batch_size = max_batch_size
+        self.max_wait_s = max_wait_s
+        self.max_queue_size = max_queue_size
+        self.observer = observer
+        self.cost = cost_model or BatchCostModel()
+        self.name = name
+        self._queue: collections.deque[_Pending[PayloadT, ResultT]] = collections.deque()
+        self._cond = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._accepting = False
+        self._stopping = False
+        self._busy_until = 0.0  # predicted end of the running batch (monotonic), 0 when idle
+        self._in_flight = 0
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        """Start the inference thread and accept requests."""
+        if self._thread is not None:
+            raise RuntimeError(f"{self.name} already started")
+        self._stopping = False
+        self._thread = threading.Thread(target=self._loop, name=self.name, daemon=True)
+        self._thread.start()
+        self._accepting = True
+
+    def stop(self, drain_timeout_s: float = 10.0) -> None:
+        """Refuse new requests, finish the queued ones (up to ``drain_timeout_s``), then end the thread.
+
+        Blocking: call it from a thread (``asyncio.to_thread``) when the event loop must keep running
+        to deliver the drained results.
+        """
+        self._accepting = False
+        deadline = time.monotonic() + drain_timeout_s
+        with self._cond:
+            while (self._queue or self._in_flight) and time.monotonic() < deadline:
+                self._cond.wait(min(0.05, max(deadline - time.monotonic(), 0.0)))
+            self._stopping = True
+            leftovers = list(self._queue)
+            self._queue.clear()
+            self._cond.notify_all()
+        for item in leftovers:
+            self._reject(item, REJECT_NOT_ACCEPTING, "the service is shutting down")
+        if self._thread is not None:
+            self._thread.join(timeout=max(deadline - time.monotonic(), 1.0))
+            self._thread = None
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive() and not self._stopping
+
+    @property
+    def accepting(self) -> bool:
+        return self._accepting and self.alive
+
+    @property
+    def queue_depth(self) -> int:
+        return len(self._queue)
+
+    # ----------------------------------------------------------------- requests
+    async def submit(self, payload: PayloadT, deadline: float) -> tuple[ResultT, BatchStats]:
+        """Run ``payload`` in a batch and return its result, or raise :class:`Rejected`.
+
+        ``deadline`` is a ``time.monotonic()`` instant. Cancelling the awaiting task (client left)
+        removes the request from its batch if it has not launched yet.
+        """
+        loop = asyncio.get_running_loop()
+        now = time.monotonic()
+        item = _Pending(
+            payload=payload, future=loop.create_future(), loop=loop, arrival=now, deadline=deadline
+        )
+        with self._cond:
+            if not self.accepting:
+                code, reason = (
+                    REJECT_NOT_ACCEPTING,
+                    "the service is not accepting requests (starting or draining)",
+                )
+            elif len(self._queue) >= self.max_queue_size:
+                code, reason = REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
+            elif (finish := self._predicted_finish(now, len(self._queue))) > deadline:
+                code, reason = (
+                    REJECT_DEADLINE,
+                    (f"predicted to finish {1000 * (finish - deadline):.1f} ms after its deadline"),
+                )
+            else:
+                code = reason = ""
+                self._queue.append(item)
+                depth = len(self._queue)
+                self._cond.notify()
+        if code:
+            if self.observer:
+                self.observer.on_rejected(code)
+            raise Rejected(code, reason)
+        if self.observer:
+            self.observer.on_queue_depth(depth)
+        try:
+            return await item.future
+        except asyncio.CancelledError:
+            if not item.future.done():
+                item.future.cancel()
+            raise
+
+    def _predicted_finish(self, now: float, position: int) -> float:
+        start = max(now, self._busy_until)
+        full_batches_ahead, rest = divmod(position, self.max_batch_size)
+        return (
+            start
+            + full_batches_ahead * self.cost.estimate(self.max_batch_size)
+            + self.cost.estimate(rest + 1)
+        )
+
+    # ----------------------------------------------------------------- warm-up
+    def calibrate(self, make_payload: Callable[[int], PayloadT], repeats: int = 3) -> dict[int, float]:
+        """Run every batch size 1..max_batch_size ``repeats`` times (warm-up) and seed the cost model.
+
+        Call before :meth:`start`. The first run of each size is discarded as warm-up.
+        """
+        for size in range(1, self.max_batch_size + 1):
+            batch = [make_payload(i) for i in range(size)]
+            for attempt in range(repeats + 1):
+                began = time.perf_counter()
+                results = self.run_batch(batch)
+                elapsed = time.perf_counter() - began
+                errors = [r for r in results if isinstance(r, BaseException)]
+                if errors:
+                    raise RuntimeError(f"warm-up batch of {size} failed") from errors[0]
+                if attempt > 0:
+                    self.cost.observe(size, elapsed)
+        return self.cost.snapshot()
+
+    # ----------------------------------------------------------------- inference thread
+    def _loop(self) -> None:
+        while True:
+            batch = self._next_batch()
+            if batch is None:
+                return
+            if batch:
+                self._execute(batch)
+
+    def _next_batch(self) -> list[_Pending[PayloadT, ResultT]] | None:
+        with self._cond:
+            while not self._queue:
+                if self._stopping:
+                    return None
+                self._cond.wait()
+            oldest = self._queue[0]
+            while len(self._queue) < self.max_batch_size and not self._stopping:
+                # Wait for more from the oldest arrival, never past the oldest request's slack.
+                planned = min(len(self._queue) + 1, self.max_batch_size)
+                launch_by = min(
+                    oldest.arrival + self.max_wait_s, oldest.deadline - self.cost.estimate(planned)
+                )
+                remaining = launch_by - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._cond.wait(remaining)
+            now = time.monotonic()
+            planned = min(len(self._queue), self.max_batch_size)
+            expected_end = now + self.cost.estimate(planned)
+            batch: list[_Pending[PayloadT, ResultT]] = []
+            dropped: list[tuple[_Pending[PayloadT, ResultT], str]] = []
+            while self._queue and len(batch) < self.max_batch_size:
+                item = self._queue.popleft()
+                if item.future.cancelled():
+                    dropped.append((item, "cancelled"))
+                elif expected_end > item.deadline:
+                    dropped.append((item, REJECT_EXPIRED))
+                else:
+                    item.launched_at = now
+                    batch.append(item)
+            if batch:
+                self._in_flight = len(batch)
+                self._busy_until = now + self.cost.estimate(len(batch))
+            depth = len(self._queue)
+        for item, why in dropped:
+            if why == "cancelled":
+                if self.observer:
+                    self.observer.on_cancelled()
+            else:
+                self._reject(item, why, "its deadline passed while queued")
+        if self.observer:
+            self.observer.on_queue_depth(depth)
+        return batch
+
+    def _execute(self, batch: list[_Pending[PayloadT, ResultT]]) -> None:
+        began = time.perf_counter()
+        results = self._run_isolated([item.payload for item in batch])
+        exec_s = time.perf_counter() - began
+        self.cost.observe(len(batch), exec_s)
+        with self._cond:
+            self._in_flight = 0
+            self._busy_until = 0.0
+            self._cond.notify_all()
+        waits = [item.launched_at - item.arrival for item in batch]
+        for item, result, wait in zip(batch, results, waits, strict=True):
+            stats = BatchStats(queue_wait_s=wait, exec_s=exec_s, batch_size=len(batch))
+            if isinstance(result, BaseException):
+                _send(item, None, result)
+            else:
+                _send(item, (result, stats), None)
+        if self.observer:
+            formation = max(waits) if waits else 0.0
+            self.observer.on_batch(len(batch), waits, formation, exec_s)
+
+    def _run_isolated(self, payloads: list[PayloadT]) -> list[ResultT | BaseException]:
+        try:
+            results = list(self.run_batch(payloads))
+            if len(results) != len(payloads):
+                raise RuntimeError(f"run_batch returned {len(results)} results for {len(payloads)} inputs")
+            return results
+        except Exception as error:
+            if len(payloads) == 1:
+                log.exception("%s: a request failed", self.name)
+                return [error]
+            log.warning(
+                "%s: batch of %d failed (%s); running its requests alone", self.name, len(payloads), error
+            )
+            return [result for payload in payloads for result in self._run_isolated([payload])]
+
+    def _reject(self, item: _Pending[PayloadT, ResultT], code: str, reason: str) -> None:
+        if self.observer:
+            self.observer.on_rejected(code)
+        _send(item, None, Rejected(code, reason))
+
+
+def retry_after_seconds(estimate_s: float, floor: int = 1) -> int:
+    """A whole-second Retry-After for a backlog expected to clear in ``estimate_s``."""
+    return max(floor, math.ceil(estimate_s))

@@ -1,0 +1,266 @@
+"""``worlddrive bench plan``: capacity and latency of ``POST /plan`` over HTTP, batching on vs off.
+
+For each configuration (by default it starts the server itself on 127.0.0.1, once with batching on
+and once with ``WORLDDRIVE_MAX_BATCH_SIZE=1``, one after the other so they never share the CPU):
+
+1. overhead: sequential requests (batch 1): client-side latency vs the server's model time;
+2. capacity: the highest Poisson rate whose p99 stays within the budget, every non-200 answer
+   counted as a miss (a geometric ramp, then bisection);
+3. half capacity: p50/p90/p99/max, achieved rate and outcomes;
+4. twice capacity: how fast the excess is refused (503) and the admitted requests' p99.
+
+Prints one table per step and, at the end, the whole result as JSON.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service.loadgen import (
+    example_frames,
+    http_request,
+    multipart_plan_body,
+    run_level,
+    run_sequential,
+    wait_ready,
+)
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    budget_ms: float = 53.0
+    search_level_s: float = 6.0
+    level_s: float = 20.0
+    search_steps: int = 10
+    overhead_requests: int = 60
+    k: int = 5
+    frame_height: int = 256
+    frame_width: int = 512
+    seed: int = 0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextlib.contextmanager
+def spawned_server(env_overrides: dict[str, str], log_path: str):
+    """A ``worlddrive serve`` child process on a free local port; yields its base URL."""
+    port = free_port()
+    env = {**os.environ, **env_overrides}
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "worlddrive.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        base = f"http://127.0.0.1:{port}"
+        try:
+            wait_ready(base)
+            yield base
+        finally:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def _get_json(url: str) -> dict[str, Any]:
+    import httpx
+
+    return httpx.get(url, timeout=10.0).json()
+
+
+def _metric_sum_count(base: str, name: str) -> tuple[float, float]:
+    import httpx
+
+    text = httpx.get(f"{base}/metrics", timeout=10.0).text
+    values = {}
+    for line in text.splitlines():
+        if line.startswith(f"{name}_sum ") or line.startswith(f"{name}_count "):
+            key, value = line.split()
+            values[key.rsplit("_", 1)[1]] = float(value)
+    return values.get("sum", 0.0), values.get("count", 0.0)
+
+
+def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
+    """Batch-1 latency decomposition: client end-to-end vs the server's model and stage timings."""
+    samples = asyncio.run(run_sequential(url, request, count))
+    ok = [s for s in samples if s.status == 200][5:]  # the first few warm the connection
+    if not ok:
+        return {"requests_ok": 0}
+    timings = [json.loads(s.body)["timing_ms"] for s in ok]
+    e2e = np.median([1000 * s.latency_s for s in ok])
+    model = np.median([t["model"] for t in timings])
+    return {
+        "requests_ok": len(ok),
+        "client_e2e_ms_p50": round(float(e2e), 2),
+        "server_total_ms_p50": round(float(np.median([t["server_total"] for t in timings])), 2),
+        "model_ms_p50": round(float(model), 2),
+        "decode_ms_p50": round(float(np.median([t["decode"] for t in timings])), 2),
+        "queue_wait_ms_p50": round(float(np.median([t["queue_wait"] for t in timings])), 2),
+        "overhead_ms_p50": round(float(e2e - model), 2),
+        "overhead_fraction_of_model": round(float((e2e - model) / model), 3),
+    }
+
+
+def find_capacity(
+    url: str, request: bytes, start_rps: float, options: BenchOptions
+) -> tuple[float, list[dict[str, Any]]]:
+    """Highest offered rate whose SLO p99 (non-200 = miss) stays within the budget."""
+    levels: list[dict[str, Any]] = []
+    passed: float | None = None
+    failed: float | None = None
+    rate = start_rps
+    for step in range(options.search_steps):
+        result = asyncio.run(run_level(url, request, rate, options.search_level_s, seed=options.seed + step))
+        summary = result.summary()
+        ok = result.slo_percentile_ms(99) <= options.budget_ms
+        summary["meets_slo"] = ok
+        levels.append(summary)
+        print(_level_line("search", summary), flush=True)
+        if ok:
+            passed = rate
+        else:
+            failed = rate
+        if failed is None:
+            rate *= 1.35
+        elif passed is None:
+            rate /= 1.6
+        else:
+            if failed / passed < 1.08:
+                break
+            rate = math.sqrt(passed * failed)
+    return (passed or 0.0), levels
+
+
+def _level_line(label: str, s: dict[str, Any]) -> str:
+    ok = s["ok_ms"]
+    rej = s["rejected_503_ms"]
+    return (
+        f"  {label:<8} offered {s['offered_rps']:7.2f}/s  ok {s['achieved_ok_rps']:7.2f}/s  "
+        f"ok% {100 * s['ok_fraction']:6.2f}  p50 {ok['p50']!s:>7}  p90 {ok['p90']!s:>7}  "
+        f"p99 {ok['p99']!s:>7}  "
+        f"max {ok['max']!s:>7}  slo-p99 {s['slo_p99_ms']!s:>7}  503-p99 {rej['p99']!s:>6}  {s['outcomes']}"
+    )
+
+
+def bench_server(base: str, label: str, options: BenchOptions) -> dict[str, Any]:
+    """Every step against one running server."""
+    frames = example_frames(options.frame_height, options.frame_width, options.seed)
+    ego = {"velocity": [8.0, 0.0], "acceleration": [0.0, 0.0], "driving_command": "straight"}
+    body, content_type = multipart_plan_body(frames, ego, options.k)
+    request = http_request(f"{base}/plan", body, content_type, headers={"Authorization": _auth_header()})
+    info = _get_json(f"{base}/info")
+    print(f"\n== {label}: {info['batching']}", flush=True)
+    overhead = measure_overhead(f"{base}/plan", request, options.overhead_requests)
+    print(f"  batch-1 overhead: {overhead}", flush=True)
+    exec_1 = float(info["batching"]["batch_exec_ms"].get("1", 30.0)) / 1000
+    capacity, search = find_capacity(f"{base}/plan", request, 0.45 / max(exec_1, 1e-3), options)
+    print(f"  capacity (p99 <= {options.budget_ms:g} ms, non-200 = miss): {capacity:.2f} req/s", flush=True)
+    result: dict[str, Any] = {
+        "label": label,
+        "batching": info["batching"],
+        "overhead_batch1": overhead,
+        "capacity_rps": round(capacity, 2),
+        "search": search,
+    }
+    if capacity > 0:
+        before = _metric_sum_count(base, "plan_batch_size")
+        half = asyncio.run(run_level(f"{base}/plan", request, capacity / 2, options.level_s, seed=101))
+        after = _metric_sum_count(base, "plan_batch_size")
+        result["half_capacity"] = half.summary()
+        batches = after[1] - before[1]
+        result["half_capacity"]["mean_batch_size"] = (
+            round((after[0] - before[0]) / batches, 2) if batches else None
+        )
+        print(_level_line("half", result["half_capacity"]), flush=True)
+        double = asyncio.run(run_level(f"{base}/plan", request, capacity * 2, options.level_s / 2, seed=202))
+        result["double_capacity"] = double.summary()
+        print(_level_line("2x", result["double_capacity"]), flush=True)
+    return result
+
+
+def _auth_header() -> str:
+    keys = os.environ.get("WORLDDRIVE_API_KEYS", "")
+    first = next((key.strip() for key in keys.split(",") if key.strip()), "")
+    return f"Bearer {first}" if first else "Bearer none"
+
+
+def run(
+    url: str | None, modes: list[str], options: BenchOptions, server_env: dict[str, str]
+) -> dict[str, Any]:
+    """Bench ``url``, or spawn a server per mode ('on': the model's max batch, 'off': batch 1)."""
+    report: dict[str, Any] = {"options": options.__dict__, "machine": _machine(), "runs": []}
+    if url is not None:
+        report["runs"].append(bench_server(url.rstrip("/"), "given server", options))
+        return report
+    for mode in modes:
+        env = dict(server_env)
+        if mode == "off":
+            env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
+        log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")
+        with spawned_server(env, log_path) as base:
+            report["runs"].append(bench_server(base, f"batching {mode}", options))
+    runs = {r["label"]: r for r in report["runs"]}
+    if "batching on" in runs and "batching off" in runs and runs["batching off"]["capacity_rps"]:
+        report["capacity_ratio_on_vs_off"] = round(
+            runs["batching on"]["capacity_rps"] / runs["batching off"]["capacity_rps"], 2
+        )
+    _print_summary(report)
+    return report
+
+
+def _machine() -> dict[str, Any]:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {
+        "cpus": os.cpu_count(),
+        "load_average_at_start": load,
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def _print_summary(report: dict[str, Any]) -> None:
+    print("\n== summary", flush=True)
+    header = f"{'config':<14}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
+    header += f"{'2x: 503 p99':>13}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
+    print(header)
+    for run_ in report["runs"]:
+        half = run_.get("half_capacity", {})
+        double = run_.get("double_capacity", {})
+        overhead = run_["overhead_batch1"].get("overhead_fraction_of_model")
+
+        def g(d: dict, *keys: str) -> str:
+            for key in keys:
+                d = d.get(key, {}) if isinstance(d, dict) else {}
+            return "-" if d in ({}, None) else str(d)
+
+        print(
+            f"{run_['label']:<14}{run_['capacity_rps']:>11}{g(half, 'ok_ms', 'p50'):>11}"
+            f"{g(half, 'ok_ms', 'p90'):>8}{g(half, 'ok_ms', 'p99'):>8}{g(half, 'ok_ms', 'max'):>8}"
+            f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_503_ms', 'p99'):>13}"
+            f"{g(double, 'ok_ms', 'p99'):>10}"
+            f"{g(double, 'ok_fraction'):>8}"
+            f"{overhead!s:>17}"
+        )
+    if "capacity_ratio_on_vs_off" in report:
+        print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")

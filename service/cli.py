@@ -1,0 +1,87 @@
+"""``worlddrive serve`` and ``worlddrive bench plan`` (registered by ``worlddrive.cli``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def register(cli) -> None:
+    serve = cli.add_command("serve", "run the HTTP service (one process that owns the model)", _serve)
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--log-level", default="info")
+
+    bench = cli.add_command(
+        "plan",
+        "open-loop Poisson load on POST /plan: capacity at p99 <= budget, latency at half capacity, "
+        "overload answers, batching on vs off",
+        _bench_plan,
+        group="bench",
+    )
+    bench.add_argument("--url", default=None, help="bench this running server instead of starting servers")
+    bench.add_argument("--modes", default="on,off", help="with no --url: batching modes to start, in order")
+    bench.add_argument("--budget-ms", type=float, default=53.0)
+    bench.add_argument("--level-seconds", type=float, default=20.0, help="duration of the half-capacity run")
+    bench.add_argument(
+        "--search-seconds", type=float, default=6.0, help="duration of each capacity-search level"
+    )
+    bench.add_argument("--search-steps", type=int, default=10)
+    bench.add_argument("--overhead-requests", type=int, default=60)
+    bench.add_argument("--k", type=int, default=5)
+    bench.add_argument("--frame-size", default="256x512", help="HxW of the JPEG frames sent")
+    bench.add_argument("--json", default=None, help="also write the report here")
+
+
+def _serve(args: argparse.Namespace) -> int:
+    # Passive OpenMP waiting: idle torch threads sleep instead of spinning, so the event loop and the
+    # decode threads get the (two, shared) cores between batches. Read by OpenMP at torch import.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import logging
+
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    settings = Settings()
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=False,
+        lifespan="on",
+        timeout_graceful_shutdown=int(settings.drain_timeout_s) or None,
+    )
+    uvicorn.Server(config).run()
+    return 0
+
+
+def _bench_plan(args: argparse.Namespace) -> int:
+    from service.bench import BenchOptions, run
+
+    height, width = (int(v) for v in args.frame_size.lower().split("x"))
+    options = BenchOptions(
+        budget_ms=args.budget_ms,
+        search_level_s=args.search_seconds,
+        level_s=args.level_seconds,
+        search_steps=args.search_steps,
+        overhead_requests=args.overhead_requests,
+        k=args.k,
+        frame_height=height,
+        frame_width=width,
+    )
+    modes = [mode.strip() for mode in args.modes.split(",") if mode.strip()]
+    report = run(args.url, modes, options, server_env={})
+    text = json.dumps(report, indent=1)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as handle:
+            handle.write(text)
+    return 0

@@ -1,0 +1,136 @@
+"""Service settings, read once from ``WORLDDRIVE_*`` environment variables (and an optional ``.env``).
+
+Every field is ``WORLDDRIVE_<FIELD NAME IN CAPITALS>``, e.g. ``WORLDDRIVE_MAX_BATCH_SIZE=1`` turns
+batching off and ``WORLDDRIVE_API_KEYS=key-a,key-b`` turns API keys on. Other parts of the service
+(the simulation jobs) add their own fields here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+# The checkpoint `make run` serves when WORLDDRIVE_CHECKPOINT is unset (shipped by the training issue).
+DEFAULT_CHECKPOINT = Path("checkpoints/worlddrive-cpu")
+MAX_K = 16  # candidates a client may ask for, the issue's 1..16
+
+
+class Settings(BaseSettings):
+    """Effective configuration of one service process."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="WORLDDRIVE_", env_file=".env", env_file_encoding="utf-8", extra="ignore"
+    )
+
+    # --- model ---
+    checkpoint: Path | None = Field(
+        default=None,
+        description="checkpoint directory; unset: the shipped checkpoints/worlddrive-cpu if it exists, "
+        "else a random-init model of `preset` (logged as a warning)",
+    )
+    preset: str = Field(default="cpu", description="preset used when no checkpoint is found")
+    seed: int = Field(default=0, description="seed of the random-init fallback model")
+    torch_threads: int = Field(default=2, ge=1, description="torch intra-op threads of the serving process")
+    autocast_bf16: bool = Field(
+        default=False,
+        description="bf16 autocast for /plan; off by default: on CPUs without bf16 units (this 2-core "
+        "Xeon) fp32 is about 2x faster from batch 2 up",
+    )
+
+    # --- /plan latency and batching ---
+    latency_budget_ms: float = Field(
+        default=53.0, gt=0, description="default per-request deadline, from arrival to the response"
+    )
+    response_margin_ms: float = Field(
+        default=2.0, ge=0, description="part of the budget kept for encoding and sending the response"
+    )
+    max_batch_size: int | None = Field(
+        default=None,
+        ge=1,
+        description="largest micro-batch; unset: the model's max_plan_batch; 1: no batching",
+    )
+    max_batch_wait_ms: float = Field(
+        default=2.0, ge=0, description="longest a partial batch waits, counted from its oldest request"
+    )
+    max_queue_size: int = Field(
+        default=64, ge=1, description="queued /plan requests beyond which 503 at once"
+    )
+    retry_after_s: int = Field(default=1, ge=1, description="Retry-After sent with 503 answers")
+    default_k: int = Field(default=5, ge=1, le=MAX_K)
+    warmup: bool = Field(default=True, description="run every batch size once before reporting ready")
+
+    # --- requests ---
+    max_body_bytes: int = Field(
+        default=8 * 1024 * 1024, ge=1024, description="largest request body (413 above)"
+    )
+    max_image_pixels: int = Field(
+        default=4096 * 4096, ge=1, description="largest decoded frame, width x height (decompression bombs)"
+    )
+
+    # --- security and shutdown ---
+    api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
+        default=(),
+        description="comma-separated keys; when set every route but /healthz and /readyz needs one",
+    )
+    drain_timeout_s: float = Field(default=10.0, ge=0, description="how long shutdown waits for queued work")
+
+    # --- /simulate jobs (worker/, service/simulate.py) ---
+    queue_url: str | None = Field(
+        default=None,
+        description="simulation job queue: redis://host:6379/0 (Redis Streams, scale-out) or "
+        "sqlite:///path/jobs.db; unset: SQLite in data_dir (no server needed)",
+    )
+    data_dir: Path = Field(default=Path("data"), description="SQLite job database and videos")
+    queue_key_prefix: str = Field(
+        default="worlddrive:sim:", min_length=1, description="Redis key prefix of the job queue"
+    )
+    simulation_worker: Literal["process", "off"] = Field(
+        default="process",
+        description="process: `worlddrive serve` runs a `worlddrive worker` child process; "
+        "off: only standalone workers run jobs",
+    )
+    simulation_worker_threads: int = Field(default=1, ge=1, description="torch threads of that worker")
+    simulation_max_batch: int = Field(default=4, ge=1, le=64, description="jobs denoised as one batch")
+    simulation_max_steps: int = Field(default=200, ge=1, description="largest `steps` a job may ask for")
+    simulation_lease_s: float = Field(
+        default=30.0, gt=0, description="a worker that misses heartbeats this long loses its jobs"
+    )
+    simulation_max_attempts: int = Field(default=3, ge=1, description="attempts before a job fails")
+    simulation_retention_s: float = Field(
+        default=24 * 3600.0, gt=0, description="videos are kept this long after their job finished"
+    )
+    simulation_drain_timeout_s: float = Field(
+        default=20.0, ge=0, description="on SIGTERM a worker finishes its batch only if it can within this"
+    )
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(key.strip() for key in value.split(",") if key.strip())
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.checkpoint is not None and not self.checkpoint.is_dir():
+            raise ValueError(f"WORLDDRIVE_CHECKPOINT={self.checkpoint} is not a directory")
+        if any(len(key.get_secret_value()) < 8 for key in self.api_keys):
+            raise ValueError("WORLDDRIVE_API_KEYS: every key needs at least 8 characters")
+        if self.response_margin_ms >= self.latency_budget_ms:
+            raise ValueError("response_margin_ms must be smaller than latency_budget_ms")
+        return self
+
+    def resolved_checkpoint(self) -> Path | None:
+        """The checkpoint directory to load, or None for a random-init model."""
+        if self.checkpoint is not None:
+            return self.checkpoint
+        return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_dir() else None
+
+    def public_view(self) -> dict[str, object]:
+        """Non-secret effective settings (for /info and logs)."""
+        view = self.model_dump(mode="json", exclude={"api_keys"})
+        view["api_keys_enabled"] = bool(self.api_keys)
+        return view

@@ -1,0 +1,270 @@
+"""The micro-batcher as a generic component, driven by real functions on its real thread."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.batcher import (
+    REJECT_DEADLINE,
+    REJECT_EXPIRED,
+    REJECT_NOT_ACCEPTING,
+    REJECT_QUEUE_FULL,
+    BatchCostModel,
+    MicroBatcher,
+    Rejected,
+)
+
+
+class Recorder:
+    """A real batched function (matrix products) that records the batches it ran, and can be held."""
+
+    def __init__(self) -> None:
+        self.batches: list[list[int]] = []
+        self.release = threading.Event()
+        self.release.set()
+        self.entered = threading.Event()
+        self.matrix = np.random.default_rng(0).normal(size=(64, 64))
+
+    def __call__(self, payloads):
+        self.entered.set()
+        self.release.wait(timeout=10)
+        self.batches.append(list(payloads))
+        if any(p < 0 for p in payloads):
+            raise ValueError("negative input")
+        stacked = np.stack([self.matrix * p for p in payloads])
+        return [float(x) for x in (stacked @ self.matrix).sum(axis=(1, 2))]
+
+    def expected(self, p: int) -> float:
+        return float((self.matrix * p @ self.matrix).sum())
+
+
+class Observer:
+    def __init__(self) -> None:
+        self.rejected: list[str] = []
+        self.cancelled = 0
+        self.batch_sizes: list[int] = []
+
+    def on_rejected(self, code):
+        self.rejected.append(code)
+
+    def on_cancelled(self):
+        self.cancelled += 1
+
+    def on_batch(self, size, queue_waits_s, formation_wait_s, exec_s):
+        self.batch_sizes.append(size)
+
+    def on_queue_depth(self, depth):
+        pass
+
+
+def far() -> float:
+    return time.monotonic() + 30.0
+
+
+def make(fn, **kwargs) -> MicroBatcher:
+    options = {"max_batch_size": 4, "max_wait_s": 0.002, "max_queue_size": 64, "observer": Observer()}
+    options.update(kwargs)
+    batcher = MicroBatcher(fn, **options)
+    batcher.start()
+    return batcher
+
+
+async def wait_until(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            raise AssertionError("condition not reached")
+        await asyncio.sleep(0.001)
+
+
+@pytest.mark.asyncio
+async def test_concurrent_requests_share_batches_and_get_their_own_results():
+    fn = Recorder()
+    batcher = make(fn, max_wait_s=0.05)
+    try:
+        outs = await asyncio.gather(*(batcher.submit(p, far()) for p in range(1, 11)))
+    finally:
+        batcher.stop()
+    assert [value for value, _ in outs] == pytest.approx([fn.expected(p) for p in range(1, 11)])
+    sizes = [len(b) for b in fn.batches]
+    assert sum(sizes) == 10 and max(sizes) == 4 and len(sizes) <= 4  # batched, never above the limit
+    flattened = [p for b in fn.batches for p in b]
+    assert flattened == list(range(1, 11))  # FIFO
+    assert all(stats.batch_size in sizes for _, stats in outs)
+
+
+@pytest.mark.asyncio
+async def test_a_lone_request_launches_without_a_full_batch():
+    fn = Recorder()
+    batcher = make(fn, max_batch_size=8, max_wait_s=0.002)
+    try:
+        value, stats = await batcher.submit(3, far())
+    finally:
+        batcher.stop()
+    assert value == pytest.approx(fn.expected(3))
+    assert stats.batch_size == 1 and fn.batches == [[3]]
+
+
+@pytest.mark.asyncio
+async def test_full_queue_is_rejected_at_once():
+    fn = Recorder()
+    fn.release.clear()
+    observer = Observer()
+    batcher = make(fn, max_batch_size=1, max_queue_size=2, observer=observer)
+    try:
+        first = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)  # 1 is running, the queue is empty
+        queued = [asyncio.ensure_future(batcher.submit(p, far())) for p in (2, 3)]
+        await wait_until(lambda: batcher.queue_depth == 2)
+        with pytest.raises(Rejected) as rejected:
+            await batcher.submit(4, far())
+        assert rejected.value.code == REJECT_QUEUE_FULL
+        fn.release.set()
+        results = await asyncio.gather(first, *queued)
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert len(results) == 3 and observer.rejected == [REJECT_QUEUE_FULL]
+
+
+@pytest.mark.asyncio
+async def test_predicted_deadline_miss_is_rejected_at_admission():
+    fn = Recorder()
+    cost = BatchCostModel()
+    cost.observe(1, 0.5)  # the model is known to take 500 ms
+    batcher = make(fn, cost_model=cost)
+    try:
+        with pytest.raises(Rejected) as rejected:
+            await batcher.submit(1, time.monotonic() + 0.1)
+        assert rejected.value.code == REJECT_DEADLINE
+        value, _ = await batcher.submit(2, time.monotonic() + 5.0)  # a looser deadline is admitted
+    finally:
+        batcher.stop()
+    assert value == pytest.approx(fn.expected(2)) and fn.batches == [[2]]
+
+
+@pytest.mark.asyncio
+async def test_requests_past_their_deadline_are_shed_before_launch():
+    fn = Recorder()
+    fn.release.clear()
+    batcher = make(fn, max_batch_size=1)
+    try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)
+        doomed = asyncio.ensure_future(batcher.submit(2, time.monotonic() + 0.02))
+        await asyncio.sleep(0.05)  # its deadline passes while 1 runs
+        fn.release.set()
+        await blocker
+        with pytest.raises(Rejected) as rejected:
+            await doomed
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert rejected.value.code == REJECT_EXPIRED
+    assert fn.batches == [[1]]  # 2 never reached the model
+
+
+@pytest.mark.asyncio
+async def test_cancelled_requests_are_dropped_before_launch():
+    fn = Recorder()
+    fn.release.clear()
+    observer = Observer()
+    batcher = make(fn, max_batch_size=4, observer=observer)
+    try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)
+        leaving = asyncio.ensure_future(batcher.submit(2, far()))
+        staying = asyncio.ensure_future(batcher.submit(3, far()))
+        await wait_until(lambda: batcher.queue_depth == 2)
+        leaving.cancel()
+        await asyncio.sleep(0)
+        fn.release.set()
+        await blocker
+        value, _ = await staying
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert value == pytest.approx(fn.expected(3))
+    assert fn.batches == [[1], [3]] and observer.cancelled == 1 and leaving.cancelled()
+
+
+@pytest.mark.asyncio
+async def test_one_bad_input_does_not_fail_its_batch_mates():
+    fn = Recorder()
+    fn.release.clear()
+    batcher = make(fn, max_batch_size=4, max_wait_s=0.05)
+    try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)
+        mates = [asyncio.ensure_future(batcher.submit(p, far())) for p in (2, -1, 3)]
+        await wait_until(lambda: batcher.queue_depth == 3)
+        fn.release.set()
+        await blocker
+        outcomes = await asyncio.gather(*mates, return_exceptions=True)
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert outcomes[0][0] == pytest.approx(fn.expected(2))
+    assert isinstance(outcomes[1], ValueError)
+    assert outcomes[2][0] == pytest.approx(fn.expected(3))
+    assert [2, -1, 3] in fn.batches  # tried together first, then alone
+    assert [2] in fn.batches and [-1] in fn.batches and [3] in fn.batches
+
+
+@pytest.mark.asyncio
+async def test_per_item_exceptions_reach_only_their_request():
+    def half_fails(payloads):
+        return [ValueError(f"bad {p}") if p % 2 else p * 10 for p in payloads]
+
+    batcher = make(half_fails, max_wait_s=0.05)
+    try:
+        outcomes = await asyncio.gather(*(batcher.submit(p, far()) for p in range(4)), return_exceptions=True)
+    finally:
+        batcher.stop()
+    assert outcomes[0][0] == 0 and outcomes[2][0] == 20
+    assert isinstance(outcomes[1], ValueError) and isinstance(outcomes[3], ValueError)
+
+
+@pytest.mark.asyncio
+async def test_stop_drains_queued_work_then_refuses():
+    fn = Recorder()
+    fn.release.clear()
+    batcher = make(fn, max_batch_size=2)
+    tasks = [asyncio.ensure_future(batcher.submit(p, far())) for p in range(1, 6)]
+    await asyncio.to_thread(fn.entered.wait, 5)
+    stopper = asyncio.ensure_future(asyncio.to_thread(batcher.stop, 10.0))
+    await wait_until(lambda: not batcher.accepting)
+    with pytest.raises(Rejected) as rejected:
+        await batcher.submit(9, far())
+    assert rejected.value.code == REJECT_NOT_ACCEPTING
+    fn.release.set()
+    results = await asyncio.gather(*tasks)
+    await stopper
+    assert [value for value, _ in results] == pytest.approx([fn.expected(p) for p in range(1, 6)])
+    assert not batcher.alive
+
+
+@pytest.mark.asyncio
+async def test_calibrate_warms_every_batch_size_and_seeds_the_cost_model():
+    fn = Recorder()
+    batcher = MicroBatcher(fn, max_batch_size=3, max_wait_s=0.001, max_queue_size=4)
+    costs = batcher.calibrate(lambda i: i + 1, repeats=2)
+    assert sorted(costs) == [1, 2, 3] and all(seconds > 0 for seconds in costs.values())
+    assert [len(b) for b in fn.batches] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+
+
+def test_cost_model_interpolates_between_and_beyond_observed_sizes():
+    cost = BatchCostModel()
+    assert cost.estimate(4) == 0.0
+    cost.observe(1, 0.010)
+    assert cost.estimate(1) == pytest.approx(0.010) and cost.estimate(2) == pytest.approx(0.020)
+    cost.observe(4, 0.016)
+    assert cost.estimate(2) == pytest.approx(0.012) and cost.estimate(8) == pytest.approx(0.024)
+    cost.observe(1, 0.030)
+    cost.observe(1, 5.0)  # a spike of a shared CPU barely moves the running median
+    assert cost.estimate(1) == pytest.approx(0.030)
