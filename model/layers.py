@@ -1,0 +1,153 @@
+"""Shared building blocks: MLPs, 2D sin-cos positions and a post-norm transformer decoder on SDPA.
+
+The decoder reproduces ``nn.TransformerDecoder(batch_first=True, norm_first=False, activation=relu)``
+layer for layer (self-attention, cross-attention, FFN, each followed by residual + LayerNorm) but
+calls ``F.scaled_dot_product_attention`` directly: on CPU with bf16 autocast at batch > 1 the
+stock module falls onto a slow path, this one is about 2x faster (dependencies.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.presets import DecoderConfig
+
+
+class Mlp(nn.Sequential):
+    """Linear -> GELU -> (LayerNorm) -> Linear (timm ``Mlp`` with ``norm_layer``), as the authors use."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int, norm: bool = True) -> None:
+        super().__init__(
+            nn.Linear(in_dim, hidden),
+            nn.GELU(),
+            nn.LayerNorm(hidden) if norm else nn.Identity(),
+            nn.Linear(hidden, out_dim),
+        )
+
+
+class ConvMlp(nn.Sequential):
+    """1x1 conv -> GELU -> BatchNorm2d -> dropout -> 1x1 conv (timm ``Mlp(use_conv=True)``)."""
+
+    def __init__(self, in_channels: int, hidden: int, out_channels: int, dropout: float = 0.0) -> None:
+        super().__init__(
+            nn.Conv2d(in_channels, hidden, 1),
+            nn.GELU(),
+            nn.BatchNorm2d(hidden),
+            nn.Dropout(dropout),
+            nn.Conv2d(hidden, out_channels, 1),
+        )
+
+
+def head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """Linear -> ReLU -> Linear, the planner's and rewarder's score heads."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
+
+
+def sincos_2d(dim: int, height: int, width: int) -> torch.Tensor:
+    """(height * width, dim) 2D sin-cos positions, row-major, half the channels per axis (MAE style)."""
+    if dim % 4:
+        raise ValueError("sin-cos position width must be a multiple of 4")
+    quarter = dim // 4
+    omega = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter))
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij"
+    )
+    parts = []
+    for grid in (xs.reshape(-1), ys.reshape(-1)):
+        angles = grid[:, None] * omega[None]
+        parts += [torch.sin(angles), torch.cos(angles)]
+    return torch.cat(parts, dim=1).float()
+
+
+class Attention(nn.Module):
+    """Multi-head attention on ``F.scaled_dot_product_attention`` (no mask; queries attend to all keys)."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"width {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, query: torch.Tensor, memory: torch.Tensor, dropout: float = 0.0) -> torch.Tensor:
+        """query (B, Q, D), memory (B, N, D) -> (B, Q, D)."""
+        batch, num_q, dim = query.shape
+        head_dim = dim // self.heads
+        q = self.q(query).view(batch, num_q, self.heads, head_dim).transpose(1, 2)
+        k, v = self.kv(memory).view(batch, memory.shape[1], 2, self.heads, head_dim).permute(2, 0, 3, 1, 4)
+        attended = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout)
+        return self.out(attended.transpose(1, 2).reshape(batch, num_q, dim))
+
+
+class DecoderLayer(nn.Module):
+    """Post-norm decoder layer: x = LN(x + SA(x)); x = LN(x + CA(x, mem)); x = LN(x + FFN(x))."""
+
+    def __init__(self, dim: int, heads: int, ffn: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attention = Attention(dim, heads)
+        self.cross_attention = Attention(dim, heads)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn, dim))
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.norm3 = nn.LayerNorm(dim)
+        self.dropout = nn.Dropout(dropout)
+        self.attention_dropout = dropout
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        p = self.attention_dropout if self.training else 0.0
+        x = self.norm1(x + self.dropout(self.self_attention(x, x, p)))
+        x = self.norm2(x + self.dropout(self.cross_attention(x, memory, p)))
+        return self.norm3(x + self.dropout(self.ffn(x)))
+
+
+class TransformerDecoder(nn.Module):
+    """A stack of :class:`DecoderLayer`: queries (B, Q, D) over memory (B, N, D) -> (B, Q, D)."""
+
+    def __init__(self, dim: int, config: DecoderConfig) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            DecoderLayer(dim, config.heads, config.ffn, config.dropout) for _ in range(config.layers)
+        )
+
+    def forward(self, queries: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        x = queries
+        for layer in self.layers:
+            x = layer(x, memory)
+        return x
+
+
+def init_normal(module: nn.Module, std: float = 0.02) -> None:
+    """The authors' init for new modules: Linear/Embedding ~ N(0, 0.02), zero bias, LayerNorm (1, 0)."""
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear | nn.Embedding):
+            nn.init.normal_(sub.weight, 0.0, std)
+            if isinstance(sub, nn.Linear) and sub.bias is not None:
+                nn.init.zeros_(sub.bias)
+        elif isinstance(sub, nn.LayerNorm) and sub.elementwise_affine:
+            nn.init.ones_(sub.weight)
+            nn.init.zeros_(sub.bias)
+
+
+def log_softmax_probability(logits: torch.Tensor) -> torch.Tensor:
+    """log softmax over the last axis, in float32 (scores are combined in log space)."""
+    return torch.log_softmax(logits.float(), dim=-1)
+
+
+__all__ = [
+    "Attention",
+    "ConvMlp",
+    "DecoderLayer",
+    "Mlp",
+    "TransformerDecoder",
+    "head",
+    "init_normal",
+    "log_softmax_probability",
+    "sincos_2d",
+    "math",
+]

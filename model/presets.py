@@ -1,0 +1,216 @@
+"""The single source of truth for model shapes: the ``paper`` and ``cpu`` presets.
+
+A :class:`WorldDriveConfig` is the architecture (it is what ``config.json`` stores); runtime knobs
+(device, bf16 autocast, compile) are not part of it. ``paper`` follows the authors' released code
+(reference 1.2-1.11): CogVideoX-2B VAE and 30-layer 1920-wide DiT, 512x1024 planner input,
+256x512 world-model input, d=512 8-layer planner decoder, 256 anchors, M=2048, K=5. ``cpu`` keeps
+every stage and shrinks widths and image sizes so the plan forward fits 30 ms on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES
+
+PRESET_NAMES = ("paper", "cpu")
+LATENT_CHANNELS = 16  # CogVideoX latent width, both presets
+SPATIAL_COMPRESSION = 8
+TEMPORAL_COMPRESSION = 4
+PATCH_SIZE = 2
+# Latent frames: history clip (4 zero + 4 real frames) -> 2; 9 future frames -> 3.
+HISTORY_LATENT_FRAMES = 2
+FUTURE_LATENT_FRAMES = (NUM_FUTURE_FRAMES - 1) // TEMPORAL_COMPRESSION + 1
+NUM_PADDING_FRAMES = NUM_HISTORY_FRAMES
+
+# The CogVideoX-2B scheduler (public scheduler_config.json); class defaults differ, so always pass it.
+COGVIDEOX_SCHEDULER: dict[str, Any] = {
+    "num_train_timesteps": 1000,
+    "beta_start": 0.00085,
+    "beta_end": 0.012,
+    "beta_schedule": "scaled_linear",
+    "clip_sample": False,
+    "set_alpha_to_one": True,
+    "steps_offset": 0,
+    "prediction_type": "v_prediction",
+    "rescale_betas_zero_snr": True,
+    "snr_shift_scale": 3.0,
+    "timestep_spacing": "trailing",
+}
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """A post-norm transformer decoder (SDPA): layers, heads, FFN width, dropout."""
+
+    layers: int
+    heads: int
+    ffn: int
+    dropout: float
+
+
+@dataclass(frozen=True)
+class WorldDriveConfig:
+    """Every architecture number of WorldDrive. Image sizes are (H, W) in pixels."""
+
+    preset: str
+    planner_image_size: tuple[int, int]
+    world_model_image_size: tuple[int, int]
+    # CogVideoX VAE (diffusers AutoencoderKLCogVideoX kwargs beyond the fixed 3 -> 16 channels).
+    vae_block_out_channels: tuple[int, ...]
+    vae_layers_per_block: int
+    vae_norm_num_groups: int
+    vae_scaling_factor: float
+    # Visual adapter (1x1 conv Mlp on 2 x 16 history-latent channels).
+    adapter_hidden: int
+    # Trajectory vocabulary and encoder.
+    num_anchors: int
+    topk: int  # K trajectory tokens / rewarder candidates
+    trajectory_hidden: int
+    trajectory_dim: int
+    # TA-DiT (diffusers CogVideoXTransformer3DModel).
+    dit_layers: int
+    dit_heads: int
+    dit_head_dim: int
+    dit_time_embed_dim: int
+    # Planner.
+    planner_dim: int
+    planner_decoder: DecoderConfig
+    # Rewarder.
+    scene_decoder: DecoderConfig
+    trajectory_decoder: DecoderConfig
+    # Runtime defaults that callers read (not architecture, but preset-specific).
+    default_simulation_steps: int = 50
+    max_plan_batch: int = 8
+    scheduler: dict[str, Any] = field(default_factory=lambda: dict(COGVIDEOX_SCHEDULER))
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESET_NAMES:
+            raise ValueError(f"preset must be one of {list(PRESET_NAMES)}, got {self.preset!r}")
+        for name in ("planner_image_size", "world_model_image_size"):
+            size = tuple(getattr(self, name))
+            object.__setattr__(self, name, size)
+            unit = SPATIAL_COMPRESSION * PATCH_SIZE
+            if len(size) != 2 or size[0] % unit or size[1] % unit:
+                raise ValueError(f"{name} must be (H, W) with both multiples of {unit}, got {size}")
+        object.__setattr__(self, "vae_block_out_channels", tuple(self.vae_block_out_channels))
+        if any(c % self.vae_norm_num_groups for c in self.vae_block_out_channels):
+            raise ValueError("vae_norm_num_groups must divide every vae_block_out_channels entry")
+        if self.trajectory_dim != self.planner_dim:
+            raise ValueError("trajectory_dim must equal planner_dim (candidate tokens feed the rewarder)")
+        if not 1 <= self.topk <= 16:
+            raise ValueError("topk must be within 1..16")
+
+    # Derived sizes, defined once here.
+    @property
+    def dit_width(self) -> int:
+        return self.dit_heads * self.dit_head_dim
+
+    @property
+    def planner_latent_size(self) -> tuple[int, int]:
+        return (
+            self.planner_image_size[0] // SPATIAL_COMPRESSION,
+            self.planner_image_size[1] // SPATIAL_COMPRESSION,
+        )
+
+    @property
+    def world_model_latent_size(self) -> tuple[int, int]:
+        h, w = self.world_model_image_size
+        return (h // SPATIAL_COMPRESSION, w // SPATIAL_COMPRESSION)
+
+    @property
+    def num_visual_tokens(self) -> int:
+        h, w = self.planner_latent_size
+        return (h // PATCH_SIZE) * (w // PATCH_SIZE)
+
+    @property
+    def num_future_queries(self) -> int:
+        """M: one future-scene query per world-model latent pixel (2048 = 32 x 64 in the paper)."""
+        h, w = self.world_model_latent_size
+        return h * w
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WorldDriveConfig:
+        """Build from ``to_dict`` output; unknown keys are an error (they would be silently ignored)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown WorldDrive config keys {unknown}; known keys: {sorted(known)}")
+        values = dict(data)
+        for name in ("planner_decoder", "scene_decoder", "trajectory_decoder"):
+            if isinstance(values.get(name), dict):
+                values[name] = DecoderConfig(**values[name])
+        for name in ("planner_image_size", "world_model_image_size", "vae_block_out_channels"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
+
+def paper_config() -> WorldDriveConfig:
+    """The authors' shapes (reference 1.2-1.11)."""
+    return WorldDriveConfig(
+        preset="paper",
+        planner_image_size=(512, 1024),
+        world_model_image_size=(256, 512),
+        vae_block_out_channels=(128, 256, 256, 512),
+        vae_layers_per_block=3,
+        vae_norm_num_groups=32,
+        vae_scaling_factor=1.15258426,
+        adapter_hidden=64,
+        num_anchors=256,
+        topk=5,
+        trajectory_hidden=1024,
+        trajectory_dim=512,
+        dit_layers=30,
+        dit_heads=30,
+        dit_head_dim=64,
+        dit_time_embed_dim=512,
+        planner_dim=512,
+        planner_decoder=DecoderConfig(layers=8, heads=8, ffn=1024, dropout=0.3),
+        scene_decoder=DecoderConfig(layers=4, heads=8, ffn=1024, dropout=0.3),
+        trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=1024, dropout=0.0),
+        default_simulation_steps=50,
+        max_plan_batch=8,
+    )
+
+
+def cpu_config() -> WorldDriveConfig:
+    """Every stage of the paper, sized for a 30 ms plan forward on 2 CPU cores."""
+    return WorldDriveConfig(
+        preset="cpu",
+        planner_image_size=(64, 128),
+        world_model_image_size=(64, 128),
+        vae_block_out_channels=(8, 16, 16, 16),
+        vae_layers_per_block=1,
+        vae_norm_num_groups=4,
+        vae_scaling_factor=1.0,
+        adapter_hidden=64,
+        num_anchors=256,
+        topk=5,
+        trajectory_hidden=256,
+        trajectory_dim=128,
+        dit_layers=4,
+        dit_heads=4,
+        dit_head_dim=32,
+        dit_time_embed_dim=128,
+        planner_dim=128,
+        planner_decoder=DecoderConfig(layers=2, heads=4, ffn=256, dropout=0.1),
+        scene_decoder=DecoderConfig(layers=1, heads=4, ffn=256, dropout=0.1),
+        trajectory_decoder=DecoderConfig(layers=1, heads=4, ffn=256, dropout=0.0),
+        default_simulation_steps=10,
+        max_plan_batch=8,
+    )
+
+
+def get_config(preset: str) -> WorldDriveConfig:
+    """The config of a named preset."""
+    if preset == "paper":
+        return paper_config()
+    if preset == "cpu":
+        return cpu_config()
+    raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")

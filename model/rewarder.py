@@ -1,0 +1,97 @@
+"""The Future-aware Rewarder (paper 3.4, reference 1.11) and its losses L_align and L_reward.
+
+M learnable future-scene queries (one per world-model latent pixel, with 2D sin-cos positions)
+decode, for each candidate k, over memory [planner visual tokens; e_k] into a future scene latent
+F_k (B, K, M, d). ``latent_proj`` maps F_k into the world model's latent space (16 channels, for
+distillation, L_align). A trajectory decoder with e_k as its one query reads F_k; g_k = h_k +
+mean(F_k); an MLP gives the scalar reward r_k. The plan is argmax_k r_k. The authors build three
+reward heads and use only the first (reference 1.14 #4); we build the one that is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.layers import TransformerDecoder, head, init_normal, sincos_2d
+from model.presets import LATENT_CHANNELS, WorldDriveConfig
+
+# Bradley-Terry pair selection (reference 1.11): PDMS margin and the hard-pair weight.
+PAIR_MARGIN = 0.0005
+HARD_PAIR_WEIGHT = 5.0
+HARD_LOW_PDMS = 0.6
+HARD_HIGH_PDMS = 0.98
+
+
+@dataclass
+class RewarderOutput:
+    rewards: torch.Tensor  # (B, K)
+    future_latents: torch.Tensor  # (B, K, 16, h, w): latent_proj(F_k), the distillation prediction
+
+
+class FutureAwareRewarder(nn.Module):
+    """Rewards K candidates from the scene tokens and each candidate's trajectory token."""
+
+    def __init__(self, config: WorldDriveConfig) -> None:
+        super().__init__()
+        d = config.planner_dim
+        self.latent_size = config.world_model_latent_size
+        # 1. Future-scene queries with positions over the world-model latent grid.
+        self.future_queries = nn.Embedding(config.num_future_queries, d)
+        self.register_buffer("query_positions", sincos_2d(d, *self.latent_size), persistent=False)
+        # 2. Future-scene decoder and the projection into the world model's latent space.
+        self.scene_decoder = TransformerDecoder(d, config.scene_decoder)
+        self.latent_proj = nn.Linear(d, LATENT_CHANNELS)
+        # 3. Future-aware trajectory decoder and the reward MLP.
+        self.trajectory_decoder = TransformerDecoder(d, config.trajectory_decoder)
+        self.reward_head = head(d, 128, 1)
+        init_normal(self)
+
+    def forward(self, visual_tokens: torch.Tensor, candidate_tokens: torch.Tensor) -> RewarderOutput:
+        """visual_tokens (B, T, d) from the planner; candidate_tokens (B, K, d) -> rewards (B, K)."""
+        batch, num_candidates, d = candidate_tokens.shape
+        dtype = visual_tokens.dtype
+        candidates = candidate_tokens.to(dtype).reshape(batch * num_candidates, 1, d)
+        visual = (
+            visual_tokens[:, None].expand(-1, num_candidates, -1, -1).reshape(batch * num_candidates, -1, d)
+        )
+        memory = torch.cat([visual, candidates], dim=1)  # (BK, T + 1, d)
+        queries = (self.future_queries.weight + self.query_positions).to(dtype)
+        scene = self.scene_decoder(queries.expand(batch * num_candidates, -1, -1), memory)  # (BK, M, d)
+        trajectory = self.trajectory_decoder(candidates, scene)[:, 0]  # (BK, d)
+        fused = trajectory + scene.mean(dim=1)
+        rewards = self.reward_head(fused).float().view(batch, num_candidates)
+        height, width = self.latent_size
+        latents = self.latent_proj(scene).float()  # (BK, M, 16)
+        latents = latents.transpose(1, 2).reshape(batch, num_candidates, LATENT_CHANNELS, height, width)
+        return RewarderOutput(rewards=rewards, future_latents=latents)
+
+
+def alignment_loss(predicted: torch.Tensor, world_model_latents: torch.Tensor) -> torch.Tensor:
+    """L_align: MSE between latent_proj(F_k) (B, K, 16, h, w) and the stop-gradient TA-DiT target.
+
+    The target is the frozen world model's generated future latents (B, K, 3, 16, h, w) for each
+    candidate, averaged over the 3 future frames (reference 1.11), or already averaged (B, K, 16, h, w).
+    """
+    target = world_model_latents.detach().float()
+    if target.dim() == predicted.dim() + 1:
+        target = target.mean(dim=2)
+    return F.mse_loss(predicted.float(), target)
+
+
+def reward_loss(rewards: torch.Tensor, pdms: torch.Tensor) -> torch.Tensor:
+    """L_reward, Bradley-Terry over preference pairs (reference 1.11).
+
+    Notation: for every ordered pair (i, j) of a row's candidates with PDMS_i - PDMS_j > 0.0005,
+    the term is -w_ij log sigmoid(r_i - r_j), w_ij = 5 if PDMS_j < 0.6 or PDMS_j > 0.98 else 1;
+    L = sum of terms / (number of valid pairs + 1e-8). rewards, pdms: (B, K).
+    """
+    margin = pdms[:, :, None] - pdms[:, None, :]  # (B, K, K): i better than j
+    valid = margin > PAIR_MARGIN
+    loser = pdms[:, None, :].expand_as(margin)
+    weight = torch.where((loser < HARD_LOW_PDMS) | (loser > HARD_HIGH_PDMS), HARD_PAIR_WEIGHT, 1.0)
+    terms = -F.logsigmoid(rewards[:, :, None] - rewards[:, None, :]) * weight
+    return (terms * valid).sum() / (valid.sum() + 1e-8)

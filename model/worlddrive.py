@@ -1,0 +1,410 @@
+"""WorldDrive assembled: ``plan`` (VAE -> adapter -> planner -> rewarder) and ``simulate`` (TA-DiT).
+
+Sub-modules, for the training phases of the curriculum:
+- ``vae`` (:class:`model.vae.CogVideoXVAE`): frozen; in the ``cpu`` preset trained from scratch first.
+- ``adapter``, ``trajectory_encoder``, ``world_model``: trained together with
+  :func:`model.world_model.world_model_loss` (history latents + trajectory tokens -> future latents).
+- ``planner``: trained with :func:`model.planner.planner_loss` on top of frozen inherited parts
+  (``planner.frozen_modules()``, copied from the world model by ``planner.inherit``).
+- ``rewarder``: trained with :func:`model.rewarder.reward_loss` and
+  :func:`model.rewarder.alignment_loss` against ``world_model_targets`` (frozen TA-DiT, one step).
+
+One trajectory encoder per role (reference 1.14 #3): the world model conditions on its own
+``trajectory_encoder``; the planner's queries and the rewarder's candidate tokens e_k use the
+planner's frozen copy (equal to the world model's at inheritance).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.adapter import VisualAdapter
+from model.planner import MultiModalPlanner, PlannerOutput, select_top_k
+from model.presets import WorldDriveConfig, get_config
+from model.rewarder import FutureAwareRewarder
+from model.trajectory_encoder import TrajectoryEncoder
+from model.types import EGO_STATUS_DIM, NUM_HISTORY_FRAMES, NUM_POSES, InvalidInputError
+from model.vae import CogVideoXVAE, build_cogvideox_vae, load_pretrained_vae
+from model.vocabulary import TrajectoryVocabulary
+from model.world_model import (
+    TrajectoryAwareDiT,
+    build_transformer,
+    load_pretrained_scheduler_config,
+    load_pretrained_transformer,
+)
+
+MAX_TOP_K = 16
+
+
+@dataclass
+class PlanOutput:
+    """``WorldDrive.plan`` results, all on CPU. B rows, k candidates in planner-score order."""
+
+    trajectories: torch.Tensor  # (B, k, 8, 3) float32: anchor + offset
+    planner_scores: torch.Tensor  # (B, k) log-sum score S
+    sub_scores: dict[str, torch.Tensor]  # imitation (softmax prob), nc, dac, ttc, comfort, ep (sigmoid)
+    rewards: torch.Tensor  # (B, k) Future-aware Rewarder reward
+    selected: torch.Tensor  # (B,) long: argmax of rewards
+    timing_ms: dict[str, float] = field(default_factory=dict)  # encoders, planner, rewarder, total
+
+    @property
+    def selected_trajectories(self) -> torch.Tensor:
+        """(B, 8, 3): each row's chosen plan."""
+        rows = torch.arange(self.selected.shape[0])
+        return self.trajectories[rows, self.selected]
+
+
+class WorldDrive(nn.Module):
+    """The whole model. Build with :meth:`from_preset` or :meth:`from_pretrained`."""
+
+    def __init__(
+        self,
+        config: WorldDriveConfig,
+        vocabulary: TrajectoryVocabulary | None = None,
+        vae: CogVideoXVAE | None = None,
+        world_model: TrajectoryAwareDiT | None = None,
+    ) -> None:
+        super().__init__()
+        vocabulary = (
+            vocabulary if vocabulary is not None else TrajectoryVocabulary.kinematic(config.num_anchors)
+        )
+        if len(vocabulary) != config.num_anchors:
+            raise ValueError(
+                f"vocabulary has {len(vocabulary)} anchors, the config expects {config.num_anchors}"
+            )
+        self.config = config
+        self.vocabulary = vocabulary
+        # 1. Vision encoder: frozen CogVideoX VAE and the visual adapter.
+        self.vae = vae if vae is not None else CogVideoXVAE(build_cogvideox_vae(config))
+        self.adapter = VisualAdapter(config.adapter_hidden)
+        # 2. World model: trajectory encoder and TA-DiT.
+        self.trajectory_encoder = TrajectoryEncoder(config.trajectory_hidden, config.trajectory_dim)
+        self.world_model = world_model if world_model is not None else TrajectoryAwareDiT(config)
+        # 3. Planner, initialised from the world model's encoders and projections.
+        self.planner = MultiModalPlanner(config, vocabulary.tensor())
+        self.planner.inherit(
+            self.trajectory_encoder, self.world_model.patch_proj, self.world_model.condition_proj
+        )
+        # 4. Rewarder.
+        self.rewarder = FutureAwareRewarder(config)
+        self.autocast_bf16 = False
+        self.vae.requires_grad_(False)
+        self.eval()
+
+    # ----------------------------------------------------------------------------- construction
+    @classmethod
+    def from_preset(
+        cls,
+        preset: str,
+        seed: int = 0,
+        cogvideox_path: str | Path | None = None,
+        vocabulary: TrajectoryVocabulary | None = None,
+        device: str | torch.device = "cpu",
+        autocast_bf16: bool | None = None,
+    ) -> WorldDrive:
+        """A freshly initialised model of a preset (seeded; the global RNG is left untouched).
+
+        ``cogvideox_path``: a local CogVideoX-2B directory in diffusers layout (vae/, transformer/,
+        scheduler/) whose weights replace the random VAE and DiT (``paper`` preset only); a
+        missing directory raises FileNotFoundError; nothing is ever downloaded. ``device="meta"``
+        builds shapes only. ``autocast_bf16`` defaults to True on CPU for the ``cpu`` preset and on
+        CUDA for any preset.
+        """
+        config = get_config(preset)
+        device = torch.device(device)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            if cogvideox_path is not None:
+                if preset != "paper":
+                    raise ValueError(
+                        "cogvideox_path holds CogVideoX-2B weights: only the 'paper' preset fits them"
+                    )
+                scheduler = load_pretrained_scheduler_config(cogvideox_path)
+                config = WorldDriveConfig.from_dict({**config.to_dict(), "scheduler": scheduler})
+                vae = CogVideoXVAE(load_pretrained_vae(cogvideox_path))
+                world_model = TrajectoryAwareDiT(config, load_pretrained_transformer(cogvideox_path, config))
+                model = cls(config, vocabulary, vae=vae, world_model=world_model)
+            elif device.type == "meta":
+                with torch.device("meta"):
+                    model = cls(config, vocabulary)
+            else:
+                model = cls(config, vocabulary)
+        if device.type != "meta":
+            model.to(device)
+        if autocast_bf16 is None:
+            autocast_bf16 = device.type == "cuda" or (device.type == "cpu" and preset == "cpu")
+        model.set_autocast(autocast_bf16)
+        return model
+
+    @classmethod
+    def from_pretrained(
+        cls, path: str | Path, preset: str | None = None, device: str | torch.device = "cpu"
+    ) -> WorldDrive:
+        """Load a checkpoint directory written by :meth:`save_pretrained` (see :mod:`model.checkpoint`)."""
+        from model.checkpoint import load_checkpoint
+
+        return load_checkpoint(path, expected_preset=preset, device=device)
+
+    def save_pretrained(self, path: str | Path) -> None:
+        """Write config.json, model.safetensors and vocabulary.json into ``path``."""
+        from model.checkpoint import save_checkpoint
+
+        save_checkpoint(self, path)
+
+    def set_autocast(self, enabled: bool) -> None:
+        """Run the VAE, planner, rewarder and DiT under bf16 autocast (a runtime knob, not saved)."""
+        self.autocast_bf16 = bool(enabled)
+        self.vae.autocast_bf16 = bool(enabled)
+
+    def compile_plan(self) -> None:
+        """``torch.compile`` the planner and rewarder in place (state dict keys are unchanged)."""
+        self.planner.compile(dynamic=False)
+        self.rewarder.compile(dynamic=False)
+
+    def set_vocabulary(self, vocabulary: TrajectoryVocabulary) -> None:
+        """Swap in another vocabulary of the same size (e.g. fitted on benchmark expert trajectories)."""
+        if len(vocabulary) != self.config.num_anchors:
+            raise ValueError(
+                f"vocabulary has {len(vocabulary)} anchors, the config expects {self.config.num_anchors}"
+            )
+        self.vocabulary = vocabulary
+        self.planner.anchors.copy_(vocabulary.tensor().to(self.planner.anchors.device))
+        self.planner.train(self.planner.training)  # drops the cached anchor queries
+
+    # ----------------------------------------------------------------------------- properties
+    @property
+    def device(self) -> torch.device:
+        return self.planner.anchors.device
+
+    @property
+    def anchors(self) -> torch.Tensor:
+        """(N, 8, 3) vocabulary anchors on the model's device."""
+        return self.planner.anchors
+
+    @property
+    def planner_image_size(self) -> tuple[int, int]:
+        return self.config.planner_image_size
+
+    @property
+    def world_model_image_size(self) -> tuple[int, int]:
+        return self.config.world_model_image_size
+
+    @property
+    def max_plan_batch(self) -> int:
+        return self.config.max_plan_batch
+
+    @property
+    def default_simulation_steps(self) -> int:
+        return self.config.default_simulation_steps
+
+    def _autocast(self) -> AbstractContextManager:
+        if not self.autocast_bf16:
+            return nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    # ----------------------------------------------------------------------------- inputs
+    @staticmethod
+    def prepare_frames(images: Sequence[np.ndarray], size: tuple[int, int]) -> torch.Tensor:
+        """4 RGB uint8 (H, W, 3) arrays, oldest first -> (4, 3, H', W') float32 in [-1, 1] at ``size``.
+
+        Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1 (reference 1.1).
+        """
+        import cv2
+
+        if len(images) != NUM_HISTORY_FRAMES:
+            raise InvalidInputError(
+                "frames", f"expected {NUM_HISTORY_FRAMES} history frames, got {len(images)}"
+            )
+        height, width = size
+        out = np.empty((NUM_HISTORY_FRAMES, height, width, 3), dtype=np.float32)
+        for index, image in enumerate(images):
+            array = np.asarray(image)
+            if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
+                raise InvalidInputError(
+                    f"frames[{index}]",
+                    f"expected an RGB uint8 array (H, W, 3), got {array.dtype} {list(array.shape)}",
+                )
+            if array.shape[0] < 2 or array.shape[1] < 2:
+                raise InvalidInputError(f"frames[{index}]", "image is smaller than 2x2 pixels")
+            resized = cv2.resize(array, (width, height), interpolation=cv2.INTER_LINEAR)
+            out[index] = resized.astype(np.float32) * (2.0 / 255.0) - 1.0
+        return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+    def _check_frames(self, frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        if not isinstance(frames, torch.Tensor):
+            raise InvalidInputError("frames", "expected a torch tensor (B, 4, 3, H, W)")
+        expected = (NUM_HISTORY_FRAMES, 3, *size)
+        if frames.dim() != 5 or tuple(frames.shape[1:]) != expected:
+            raise InvalidInputError(
+                "frames", f"expected shape (B, {', '.join(map(str, expected))}), got {list(frames.shape)}"
+            )
+        if frames.shape[0] < 1:
+            raise InvalidInputError("frames", "batch is empty")
+        return frames.to(self.device, torch.float32)
+
+    # ----------------------------------------------------------------------------- plan
+    def encode_history(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8)."""
+        latents = self.vae.encode_history(frames)
+        with self._autocast():
+            return self.adapter(latents)
+
+    @torch.inference_mode()
+    def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int = 5) -> PlanOutput:
+        """frames (B, 4, 3, H, W) in [-1, 1] at ``planner_image_size``, ego_status (B, 8) -> PlanOutput.
+
+        Stages (timed): encoders = VAE encode of the zero-padded history + adapter; planner = decoder
+        over the 256 anchors + top-k by S; rewarder = candidate tokens e_k + rewarder over the k
+        candidates. Rows are independent (eval mode).
+        """
+        frames = self._check_frames(frames, self.planner_image_size)
+        ego_status = torch.as_tensor(ego_status)
+        if ego_status.dim() != 2 or ego_status.shape != (frames.shape[0], EGO_STATUS_DIM):
+            raise InvalidInputError(
+                "ego_status",
+                f"expected shape ({frames.shape[0]}, {EGO_STATUS_DIM}), got {list(ego_status.shape)}",
+            )
+        if not torch.isfinite(ego_status).all():
+            raise InvalidInputError("ego_status", "values must be finite")
+        if not isinstance(k, int) or not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
+            raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
+        ego_status = ego_status.to(self.device, torch.float32)
+        start = time.perf_counter()
+        adapted = self.encode_history(frames)
+        self._sync()
+        encoded = time.perf_counter()
+        with self._autocast():
+            planner_out = self.planner(adapted, ego_status)
+        top = select_top_k(planner_out, self.anchors, k)
+        self._sync()
+        planned = time.perf_counter()
+        rewards = self.reward_candidates(planner_out, top.anchors, top.offsets)
+        selected = rewards.argmax(dim=1)
+        self._sync()
+        done = time.perf_counter()
+        timing = {
+            "encoders": (encoded - start) * 1e3,
+            "planner": (planned - encoded) * 1e3,
+            "rewarder": (done - planned) * 1e3,
+            "total": (done - start) * 1e3,
+        }
+        return PlanOutput(
+            trajectories=top.trajectories.float().cpu(),
+            planner_scores=top.scores.float().cpu(),
+            sub_scores={key: value.float().cpu() for key, value in top.sub_scores.items()},
+            rewards=rewards.float().cpu(),
+            selected=selected.cpu(),
+            timing_ms=timing,
+        )
+
+    def reward_candidates(
+        self, planner_out: PlannerOutput, anchors: torch.Tensor, offsets: torch.Tensor
+    ) -> torch.Tensor:
+        """Rewards (B, K) of candidates given by their anchors and offsets (B, K, 8, 3)."""
+        with self._autocast():
+            tokens = self.planner.trajectory_encoder.encode_candidates(anchors, offsets)
+            return self.rewarder(planner_out.visual_tokens, tokens).rewards
+
+    def warmup(self, batch_sizes: Iterable[int]) -> None:
+        """Run ``plan`` on zeros once per batch size (twice: allocator and caches settle)."""
+        height, width = self.planner_image_size
+        for batch in batch_sizes:
+            frames = torch.zeros(batch, NUM_HISTORY_FRAMES, 3, height, width)
+            ego = torch.zeros(batch, EGO_STATUS_DIM)
+            for _ in range(2):
+                self.plan(frames, ego, k=self.config.topk)
+
+    # ----------------------------------------------------------------------------- simulate
+    def trajectory_tokens(self, trajectories: torch.Tensor) -> torch.Tensor:
+        """(B, 8, 3) trajectories -> (B, K, D) world-model tokens (K nearest anchors + offsets)."""
+        return self.trajectory_encoder(trajectories.float(), self.anchors, self.config.topk)
+
+    @torch.inference_mode()
+    def generate_latents(
+        self,
+        frames: torch.Tensor,
+        trajectories: torch.Tensor,
+        steps: int,
+        seed: int | Sequence[int] = 0,
+        on_step: Callable[[int, int], None] | None = None,
+        sampler: str = "dpm",
+    ) -> torch.Tensor:
+        """History frames at world-model size and trajectories -> future latents (B, 3, 16, h, w)."""
+        adapted = self.encode_history(frames)
+        with self._autocast():
+            tokens = self.trajectory_tokens(trajectories)
+            return self.world_model.generate(
+                adapted, tokens, steps, seed=seed, sampler=sampler, on_step=on_step
+            )
+
+    @torch.inference_mode()
+    def simulate(
+        self,
+        frames: torch.Tensor,
+        trajectories: torch.Tensor,
+        steps: int | None = None,
+        seed: int | Sequence[int] = 0,
+        on_step: Callable[[int, int], None] | None = None,
+        sampler: str = "dpm",
+    ) -> torch.Tensor:
+        """Generate the 9 future frames (0.5 .. 4.5 s) a trajectory leads to.
+
+        frames (B, 4, 3, Hw, Ww) in [-1, 1] at ``world_model_image_size``; trajectories (B, 8, 3) in the
+        ego frame. ``seed``: one int for every row, or one per row. Returns uint8 (B, 9, Hw, Ww, 3).
+        """
+        frames = self._check_frames(frames, self.world_model_image_size)
+        trajectories = torch.as_tensor(trajectories)
+        if trajectories.shape != (frames.shape[0], NUM_POSES, 3):
+            raise InvalidInputError(
+                "trajectories",
+                f"expected shape ({frames.shape[0]}, {NUM_POSES}, 3), got {list(trajectories.shape)}",
+            )
+        if not torch.isfinite(trajectories).all():
+            raise InvalidInputError("trajectories", "values must be finite")
+        steps = self.default_simulation_steps if steps is None else int(steps)
+        if steps < 1:
+            raise InvalidInputError("steps", "must be at least 1")
+        if not isinstance(seed, int) and len(seed) != frames.shape[0]:
+            raise InvalidInputError("seed", f"expected one int or {frames.shape[0]} ints, got {len(seed)}")
+        latents = self.generate_latents(
+            frames, trajectories.to(self.device, torch.float32), steps, seed, on_step, sampler
+        )
+        video = self.vae.decode(latents)  # (B, 9, 3, H, W) in [-1, 1]
+        pixels = ((video + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
+        return pixels.permute(0, 1, 3, 4, 2).contiguous().cpu()
+
+    @torch.no_grad()
+    def world_model_targets(
+        self, low_frames: torch.Tensor, candidates: torch.Tensor, seed: int | Sequence[int] = 0
+    ) -> torch.Tensor:
+        """L_align targets: the frozen TA-DiT's 1-step future latents for each candidate, time-averaged.
+
+        low_frames (B, 4, 3, Hw, Ww) at world-model size; candidates (B, K, 8, 3) -> (B, K, 16, h, w).
+        All K candidates of a row share that row's noise (reference 1.11).
+        """
+        batch, num_candidates = candidates.shape[:2]
+        adapted = self.encode_history(low_frames.to(self.device))
+        adapted = adapted.repeat_interleave(num_candidates, dim=0)
+        seeds = [int(seed)] * batch if isinstance(seed, int) else list(seed)
+        row_seeds = [s for s in seeds for _ in range(num_candidates)]
+        with self._autocast():
+            tokens = self.trajectory_tokens(
+                candidates.reshape(batch * num_candidates, NUM_POSES, 3).to(self.device)
+            )
+            future = self.world_model.generate(adapted, tokens, steps=1, seed=row_seeds)
+        return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
+
+
+__all__ = ["PlanOutput", "WorldDrive", "build_transformer"]
