@@ -1,0 +1,6 @@
+"""The procedural driving benchmark's data: road networks, traffic, IDM expert, camera, samples.
+
+Entry points: ``model.data.generate.make_sample(split, index)`` / ``ProceduralDataset`` (procedural
+samples), ``model.data.navsim.load_navsim_split`` (real NAVSIM/OpenScene data), ``DrivingSample``
+and ``AgentInput`` (``model.data.sample``), ``render_view`` (``model.data.camera``).
+"""

@@ -1,0 +1,482 @@
+"""Deterministic procedural samples: scene layout, traffic, IDM expert, PDM-Closed-style reference.
+
+``make_sample(split, index)`` draws everything from ``numpy.random.default_rng([seed, attempt])``
+with ``seed = split_seed(split, index)``; train / val / test use disjoint seed ranges. A scene is
+a straight road, a curve (clothoids into an arc) or a four-way intersection (left, right or
+straight through), with 1-3 lanes each way. Traffic: a lead vehicle in the ego lane (cruising,
+braking to a stop, or standing), a follower behind the ego, vehicles in adjacent lanes, oncoming
+vehicles, vehicles waiting on the cross road, and static obstacles (barriers, parked cars). The
+expert drives the route with IDM (curve speed limit, jerk limit); the follower reacts to it (as in a
+log); everyone else ignores the ego. Agents that the expert would collide with or get a TTC
+violation from (e.g. oncoming traffic across a left turn) are removed, and a layout whose expert
+leaves the drivable area is redrawn, so the expert is near-perfect by construction.
+
+The driving command follows OpenScene's rule (target 20 m ahead along the route centreline in the
+frame of the centreline's nearest pose: y >= 2 m left, y <= -2 m right, else straight).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from model.data.agents import (
+    DT_S,
+    T0_INDEX,
+    TIMELINE_START_S,
+    TIMELINE_STEPS,
+    AgentTracks,
+    IDMParams,
+    PathRun,
+    Vehicle,
+    simulate_path,
+    time_index,
+)
+from model.data.camera import SceneCamera
+from model.data.geometry import (
+    Path,
+    box_corners,
+    convex_overlap,
+    poses_to_local,
+    rotation,
+    to_local,
+    wrap_angle,
+)
+from model.data.roads import BuiltRoads, build_intersection, build_straight_or_curve
+from model.data.sample import POSE_TIMES_S, DrivingSample
+from model.types import EgoStatus
+
+SPLITS = ("train", "val", "test")
+SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000}
+SPLIT_CAPACITY = 10_000_000  # indices per split
+MAX_ATTEMPTS = 8
+COMMAND_LOOKAHEAD_M = 20.0
+COMMAND_LATERAL_M = 2.0
+REFERENCE_SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+WARMUP_S = 4.0
+
+CAR_COLORS = np.array(
+    [
+        [200, 30, 35],
+        [30, 60, 160],
+        [230, 230, 230],
+        [25, 25, 28],
+        [150, 150, 155],
+        [20, 120, 70],
+        [210, 170, 30],
+        [120, 40, 110],
+        [90, 60, 40],
+        [60, 150, 200],
+    ],
+    dtype=np.float64,
+)
+
+
+def split_seed(split: str, index: int) -> int:
+    """The generator seed of sample ``index`` of ``split``."""
+    if split not in SPLIT_SEED_BASE:
+        raise ValueError(f"unknown split {split!r}; expected one of {list(SPLITS)}")
+    if not 0 <= index < SPLIT_CAPACITY:
+        raise ValueError(f"index must be in [0, {SPLIT_CAPACITY}), got {index}")
+    return SPLIT_SEED_BASE[split] + int(index)
+
+
+def driving_command(route: np.ndarray, position: np.ndarray) -> str:
+    """OpenScene's command from a route centreline (P, 2) and the ego position (2,)."""
+    path = Path(route)
+    if path.length < 1.0:
+        return "unknown"
+    s, _ = path.project(position[None])
+    here = path.poses(s)[0]
+    target = path.poses(s + COMMAND_LOOKAHEAD_M)[0]
+    lateral = to_local(target[:2], here)[1]
+    if lateral >= COMMAND_LATERAL_M:
+        return "left"
+    if lateral <= -COMMAND_LATERAL_M:
+        return "right"
+    return "straight"
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class _Traffic:
+    """Agents collected per path before simulation."""
+
+    def __init__(self) -> None:
+        self.by_path: dict[str, list[Vehicle]] = {}
+        self.meta: dict[str, dict] = {}
+
+    def add(self, path_id: str, vehicle: Vehicle, kind: str, size, color) -> None:
+        self.by_path.setdefault(path_id, []).append(vehicle)
+        self.meta[vehicle.name] = {
+            "path": path_id,
+            "kind": kind,
+            "size": np.asarray(size, float),
+            "color": color,
+        }
+
+    def free(self, path_id: str, s: float, length: float, margin: float = 6.0) -> bool:
+        for other in self.by_path.get(path_id, []):
+            other_length = other.front + other.rear
+            if abs(other.s0 - s) < (length + other_length) / 2 + margin:
+                return False
+        return True
+
+
+def _vehicle_size(rng: np.random.Generator) -> np.ndarray:
+    if rng.random() < 0.1:
+        return np.array([rng.uniform(7.5, 10.0), rng.uniform(2.4, 2.6), rng.uniform(2.8, 3.4)])
+    return np.array([rng.uniform(4.2, 5.2), rng.uniform(1.75, 2.05), rng.uniform(1.45, 1.9)])
+
+
+def _color(rng: np.random.Generator) -> np.ndarray:
+    base = CAR_COLORS[rng.integers(len(CAR_COLORS))]
+    return np.clip(base + rng.normal(0, 8, 3), 0, 255)
+
+
+def _ego_placement(rng: np.random.Generator, built: BuiltRoads, route: Path) -> float:
+    """Arc length of the ego on the route at t = 0, near the layout's feature."""
+    kind = built.road_map.kind
+    if kind == "straight":
+        s_origin, _ = route.project(np.array([[0.0, 0.0]]))
+        return float(s_origin[0] + rng.uniform(-20.0, 20.0))
+    if kind == "curve":
+        s_origin, _ = route.project(np.array([[0.0, 0.0]]))
+        return float(s_origin[0] + rng.uniform(-45.0, 25.0))
+    box = built.road_map.extra["box"]
+    s_box, _ = route.project(np.array([[box[0, 0], route.points[0, 1]]]))
+    if kind == "intersection_straight":
+        return float(s_box[0] - rng.uniform(-8.0, 40.0))
+    return float(s_box[0] - rng.uniform(-8.0, 16.0))
+
+
+def _populate(
+    rng: np.random.Generator, built: BuiltRoads, route: Path, s_ego0: float, v_ego0: float, cruise: float
+) -> _Traffic:
+    traffic = _Traffic()
+    road_map = built.road_map
+    ego_point = route.poses(s_ego0)[None, :2]
+    counter = iter(range(1000))
+
+    def name() -> str:
+        return f"agent_{next(counter)}"
+
+    # Lead vehicles in the ego lane (on the route path: they turn where the ego turns).
+    if rng.random() < 0.7:
+        size = _vehicle_size(rng)
+        gap = rng.uniform(max(6.0, 1.2 * v_ego0), 45.0)
+        s0 = s_ego0 + 4.049 + gap + size[0] / 2
+        mode = rng.choice(["cruise", "brake", "stopped"], p=[0.45, 0.35, 0.2])
+        speed = 0.0 if mode == "stopped" else rng.uniform(0.3, 1.0) * max(cruise, 4.0)
+        vehicle = Vehicle(
+            name(),
+            s0,
+            speed,
+            desired_speed=max(speed, 2.0) if mode != "stopped" else 0.0,
+            front=size[0] / 2,
+            rear=size[0] / 2,
+            behaviour="stopped" if mode == "stopped" else ("brake" if mode == "brake" else "idm"),
+            brake_time_s=rng.uniform(-1.5, 2.5),
+            brake_decel=rng.uniform(1.5, 3.5),
+        )
+        traffic.add("route", vehicle, "vehicle", size, _color(rng))
+        if rng.random() < 0.4:
+            size2 = _vehicle_size(rng)
+            s2 = s0 + size[0] / 2 + rng.uniform(8.0, 30.0) + size2[0] / 2
+            speed2 = 0.0 if mode == "stopped" else speed * rng.uniform(0.8, 1.1)
+            traffic.add(
+                "route",
+                Vehicle(
+                    name(),
+                    s2,
+                    speed2,
+                    max(speed2, 2.0),
+                    size2[0] / 2,
+                    size2[0] / 2,
+                    behaviour="stopped" if mode == "stopped" else "idm",
+                ),
+                "vehicle",
+                size2,
+                _color(rng),
+            )
+    # A follower behind the ego.
+    if rng.random() < 0.5:
+        size = _vehicle_size(rng)
+        s0 = s_ego0 - 1.127 - rng.uniform(5.0, 20.0) - size[0] / 2
+        speed = max(0.0, v_ego0 + rng.uniform(-1.0, 3.0))
+        traffic.add(
+            "route",
+            Vehicle(name(), s0, speed, cruise + rng.uniform(0.0, 3.0), size[0] / 2, size[0] / 2),
+            "vehicle",
+            size,
+            _color(rng),
+        )
+    # Other lanes of the main road.
+    for lane in road_map.lanes:
+        lane_id = lane.lane_id
+        if lane_id == built.ego_lane or lane.on_route or not lane_id.startswith("main"):
+            continue
+        path = Path(built.paths[lane_id])
+        s_here, _ = path.project(ego_point)
+        oncoming = "_b" in lane_id
+        for _ in range(int(rng.integers(0, 3))):
+            size = _vehicle_size(rng)
+            s0 = s_here[0] - rng.uniform(10.0, 130.0) if oncoming else s_here[0] + rng.uniform(-35.0, 60.0)
+            if not traffic.free(lane_id, s0, size[0]) or abs(s0 - s_here[0]) < 8.0:
+                continue
+            speed = rng.uniform(3.0, 15.0)
+            traffic.add(
+                lane_id,
+                Vehicle(name(), s0, speed, speed + rng.uniform(0.0, 2.0), size[0] / 2, size[0] / 2),
+                "vehicle",
+                size,
+                _color(rng),
+            )
+        # Static obstacles: a barrier or a parked car ahead in this lane.
+        if rng.random() < 0.2:
+            s0 = s_here[0] + (-1 if oncoming else 1) * rng.uniform(15.0, 70.0)
+            if rng.random() < 0.5:
+                size = np.array([0.6, rng.uniform(1.5, min(3.0, lane.width)), 1.0])
+                kind, color = "static", np.array([235.0, 120.0, 30.0])
+            else:
+                size = _vehicle_size(rng)
+                kind, color = "vehicle", _color(rng)
+            if traffic.free(lane_id, s0, size[0], margin=10.0):
+                traffic.add(
+                    lane_id,
+                    Vehicle(name(), s0, 0.0, 0.0, size[0] / 2, size[0] / 2, behaviour="stopped"),
+                    kind,
+                    size,
+                    color,
+                )
+    # Cross traffic waiting at the intersection.
+    if road_map.kind.startswith("intersection"):
+        box = road_map.extra["box"]
+        for lane in road_map.lanes:
+            if not lane.lane_id.startswith("cross") or rng.random() < 0.5:
+                continue
+            path = Path(built.paths[lane.lane_id])
+            entry = path.project(
+                np.array([[lane.centerline[0, 0], box[0, 1] if "_f" in lane.lane_id else box[2, 1]]])
+            )[0][0]
+            size = _vehicle_size(rng)
+            s0 = entry - 9.0 - size[0] / 2 - rng.uniform(0.0, 3.0)
+            traffic.add(
+                lane.lane_id,
+                Vehicle(name(), s0, 0.0, 0.0, size[0] / 2, size[0] / 2, behaviour="stopped"),
+                "vehicle",
+                size,
+                _color(rng),
+            )
+    return traffic
+
+
+def _run_to_poses(path: Path, run: PathRun) -> tuple[np.ndarray, np.ndarray]:
+    poses = path.poses(run.s)
+    velocity = run.v[:, None] * np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], -1)
+    return poses, velocity
+
+
+def _reference(
+    route: Path,
+    s_t0: float,
+    v_t0: float,
+    a_t0: float,
+    cruise: float,
+    leaders: list[tuple[np.ndarray, float]],
+    ego_params: IDMParams,
+) -> np.ndarray:
+    """(F, 8, 3) PDM-Closed-style proposals in the t = 0 frame: IDM on the route at speed fractions."""
+    steps = len(POSE_TIMES_S) * 5 + 1
+    origin = route.poses(s_t0)
+    proposals = []
+    for fraction in REFERENCE_SPEED_FRACTIONS:
+        vehicles = [
+            Vehicle(f"lead{i}", float(s[0]), 0.0, 0.0, half, half, behaviour="scripted", scripted_s=s)
+            for i, (s, half) in enumerate(leaders)
+        ]
+        vehicles.append(
+            Vehicle("ego", s_t0, v_t0, fraction * cruise, 4.049, 1.127, params=ego_params, a0=a_t0)
+        )
+        runs = simulate_path(route, vehicles, steps, start_time_s=0.0)
+        poses = route.poses(runs["ego"].s[5::5])
+        proposals.append(poses_to_local(poses, origin))
+    return np.stack(proposals)
+
+
+def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -> DrivingSample | None:
+    from model.evaluation.pdm import PDMScorer, ScorerContext
+
+    kind = rng.choice(["straight", "curve", "intersection"], p=[0.25, 0.3, 0.45])
+    n_forward = int(rng.integers(1, 4))
+    n_backward = int(rng.integers(1, 3))
+    lane_width = float(rng.uniform(3.3, 3.8))
+    if kind == "intersection":
+        turn = str(rng.choice(["left", "right", "straight"], p=[0.4, 0.35, 0.25]))
+        built = build_intersection(rng, turn, n_forward, n_backward, lane_width)
+    else:
+        built = build_straight_or_curve(rng, str(kind), n_forward, n_backward, lane_width)
+    route = Path(built.road_map.route)
+    paths = {"route": route} | {lane_id: Path(points) for lane_id, points in built.paths.items()}
+
+    cruise = float(rng.uniform(7.0, 15.0))
+    v_t0_guess = 0.0 if rng.random() < 0.08 else float(cruise * rng.uniform(0.5, 1.05))
+    s_t0_guess = _ego_placement(rng, built, route)
+    s_init = s_t0_guess - v_t0_guess * (-TIMELINE_START_S)
+    ego_params = IDMParams(
+        max_accel=float(rng.uniform(1.2, 1.8)), max_decel=3.2, max_jerk=3.0, max_lateral_accel=2.5
+    )
+    traffic = _populate(rng, built, route, s_init, v_t0_guess, cruise)
+    ego = Vehicle("ego", s_init, v_t0_guess, cruise, 4.049, 1.127, params=ego_params)
+    traffic.by_path.setdefault("route", []).append(ego)
+
+    runs: dict[str, PathRun] = {}
+    for path_id, vehicles in traffic.by_path.items():
+        if path_id != "route":
+            runs |= simulate_path(paths[path_id], vehicles, TIMELINE_STEPS)
+            continue
+        # The ego's lane settles for a few seconds first, so t = 0 shows no start-up transient.
+        for vehicle in vehicles:
+            vehicle.s0 -= vehicle.v0 * WARMUP_S
+        warm = int(round(WARMUP_S / DT_S))
+        settled = simulate_path(route, vehicles, TIMELINE_STEPS + warm, TIMELINE_START_S - WARMUP_S)
+        runs |= {name: PathRun(r.s[warm:], r.v[warm:], r.a[warm:]) for name, r in settled.items()}
+
+    # Ego log and the t = 0 frame.
+    ego_global, _ = _run_to_poses(route, runs["ego"])
+    origin = ego_global[T0_INDEX].copy()
+    ego_poses = poses_to_local(ego_global, origin)
+    road_map = built.road_map.transformed(origin)
+
+    names = [n for n in traffic.meta]
+    if names:
+        tracks = [_run_to_poses(paths[traffic.meta[n]["path"]], runs[n]) for n in names]
+        agent_poses, agent_vel = [t[0] for t in tracks], [t[1] for t in tracks]
+        poses_local = poses_to_local(np.stack(agent_poses), origin)
+        rot = rotation(-origin[2])
+        vel_local = np.einsum("ij,atj->ati", rot, np.stack(agent_vel))
+        agents = AgentTracks(
+            ids=tuple(names),
+            kinds=tuple(traffic.meta[n]["kind"] for n in names),
+            poses=poses_local,
+            velocities=vel_local,
+            sizes=np.stack([traffic.meta[n]["size"] for n in names]),
+            colors=np.stack([traffic.meta[n]["color"] for n in names]).astype(np.uint8),
+        )
+    else:
+        agents = AgentTracks.empty()
+
+    # Ego status at t = 0 (ego frame): speed along the heading, lateral acceleration v^2 kappa.
+    run = runs["ego"]
+    v0, a0 = float(run.v[T0_INDEX]), float(run.a[T0_INDEX])
+    kappa = float(route.curvature_at(run.s[T0_INDEX]))
+    command = driving_command(road_map.route, np.zeros(2))
+    status = EgoStatus(velocity=(v0, 0.0), acceleration=(a0, v0 * v0 * kappa), driving_command=command)
+    expert = ego_poses[[time_index(t) for t in POSE_TIMES_S]]
+
+    # Remove agents that overlap the logged ego in the history, or that the expert hits / gets TTC from.
+    keep = np.ones(len(agents), dtype=bool)
+    if len(agents):
+        hist = slice(0, T0_INDEX + 1)
+        ego_hist = ego_poses[hist]
+        centre = ego_hist[:, :2] + 1.461 * np.stack([np.cos(ego_hist[:, 2]), np.sin(ego_hist[:, 2])], -1)
+        ego_box = box_corners(centre, ego_hist[:, 2], 5.176 + 1.0, 2.297 + 0.6)
+        agent_box = box_corners(
+            agents.poses[:, hist, :2],
+            agents.poses[:, hist, 2],
+            agents.sizes[:, None, 0],
+            agents.sizes[:, None, 1],
+        )
+        keep &= ~convex_overlap(ego_box[None], agent_box).any(axis=1)
+    scorer = PDMScorer()
+    for _ in range(4):
+        current = agents.subset(keep)
+        context = ScorerContext(
+            road_map, current, np.asarray(status.velocity), np.asarray(status.acceleration)
+        )
+        result = scorer.score(expert, context)
+        if result.dac[0] < 1.0:
+            return None
+        offenders = result.offending_agents[0]
+        if not offenders:
+            break
+        kept_index = np.flatnonzero(keep)
+        keep[kept_index[sorted(offenders)]] = False
+    else:
+        return None
+    agents = agents.subset(keep)
+
+    # PDM-Closed-style reference with the remaining route agents as leaders.
+    leaders = [
+        (runs[n].s[T0_INDEX:], traffic.meta[n]["size"][0] / 2)
+        for n, k in zip(names, keep, strict=True)
+        if k and traffic.meta[n]["path"] == "route" and runs[n].s[T0_INDEX] > run.s[T0_INDEX]
+    ]
+    proposals = _reference(route, float(run.s[T0_INDEX]), v0, a0, cruise, leaders, ego_params)
+    context = ScorerContext(road_map, agents, np.asarray(status.velocity), np.asarray(status.acceleration))
+    ref_scores = scorer.score(proposals, context, joint=True)
+    best = int(np.lexsort((ref_scores.progress, ref_scores.pdms))[-1])
+
+    return DrivingSample(
+        token=f"{split}-{index:07d}",
+        split=split,
+        index=index,
+        seed=seed,
+        kind=road_map.kind,
+        road_map=road_map,
+        agents=agents,
+        ego_poses=ego_poses,
+        ego_status=status,
+        expert_trajectory=expert,
+        camera=SceneCamera(road_map, agents, ego_poses),
+        reference_trajectory=proposals[best],
+        reference_progress=float(ref_scores.masked_progress[best]),
+    )
+
+
+def make_sample(split: str, index: int) -> DrivingSample:
+    """Sample ``index`` of ``split``; the same arguments always give the same sample."""
+    seed = split_seed(split, index)
+    for attempt in range(MAX_ATTEMPTS):
+        rng = np.random.default_rng([seed, attempt])
+        sample = _try_generate(rng, split, index, seed)
+        if sample is not None:
+            return sample
+    raise RuntimeError(f"could not generate a valid scene for {split}[{index}] in {MAX_ATTEMPTS} attempts")
+
+
+def iter_split(split: str, count: int, start: int = 0) -> Iterator[DrivingSample]:
+    """Samples ``start .. start + count - 1`` of ``split``."""
+    for index in range(start, start + count):
+        yield make_sample(split, index)
+
+
+class ProceduralDataset:
+    """Random access to one split: ``dataset[i]`` is ``make_sample(split, i)`` (generated on demand)."""
+
+    def __init__(self, split: str, size: int) -> None:
+        split_seed(split, max(size - 1, 0))
+        self.split = split
+        self.size = size
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, index: int) -> DrivingSample:
+        if not 0 <= index < self.size:
+            raise IndexError(index)
+        return make_sample(self.split, index)
+
+
+__all__ = [
+    "DT_S",
+    "ProceduralDataset",
+    "SPLITS",
+    "driving_command",
+    "iter_split",
+    "make_sample",
+    "split_seed",
+    "wrap_angle",
+]

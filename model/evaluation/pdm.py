@@ -1,0 +1,422 @@
+"""The NAVSIM v1 PDM score (PDMS), vectorised over a batch of candidate trajectories.
+
+Follows ``navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py`` and
+``pdm_comfort_metrics.py`` (NAVSIM v1.1):
+
+* PDMS = NC x DAC x (5 EP + 5 TTC + 2 C) / 12 (DDC computed, weight 0);
+* ego box: nuPlan's Chrysler Pacifica (length 5.176 m, width 2.297 m, rear axle 1.461 m behind the
+  box centre); poses are rear-axle poses;
+* NC: at-fault collisions (active front, stopped track, or lateral while in multiple lanes / off
+  the drivable area) score 0 for vehicles and 0.5 for static objects; non-at-fault collisions
+  (stopped ego, active rear, lateral in a single lane) put the track on the proposal's ignore list;
+* DAC: 0 if any ego corner leaves the drivable area at any of the 41 steps;
+* TTC: the ego box moved at constant speed along its heading by 0, 0.3, 0.6, 0.9 s, checked
+  against agents at that future step; 0 for a hit with an agent ahead (within 30 degrees) or, when
+  the ego is in multiple lanes, off-road or in an intersection, any agent not behind (150 degrees);
+* EP: route progress of the box centre, masked by NC x DAC, divided by the larger of itself and the
+  PDM-Closed reference's masked progress when that exceeds 5 m; else 1 (0 when NC x DAC = 0);
+* Comfort: NAVSIM's Savitzky-Golay filters and bounds, including its window lengths.
+
+How 8 poses become 41 states (NAVSIM tracks an interpolated plan with an LQR controller and a
+kinematic bicycle model; we have no tracker): the current pose (0, 0, 0) is prepended to the 8 poses
+at t = 0, 0.5 .. 4 s; x(t) and y(t) are cubic splines whose derivative at t = 0 is clamped to the
+ego's current velocity and whose second derivative is 0 at 4 s; the heading is a not-a-knot cubic
+spline of the (unwrapped) pose headings. Velocity and acceleration are the spline's first and second
+derivatives, rotated into the body frame (x longitudinal, y lateral), at t = 0, 0.1 .. 4 s. So the
+ego follows the plan exactly through its 8 poses (a tracker would lag slightly), and a plan that
+contradicts the current speed shows up as a hard acceleration, where an LQR would saturate instead.
+Other differences: agents are non-reactive log replay (as NAVSIM v1); the drivable area is our
+procedural map; the PDM-Closed reference is IDM on the route centreline at several speeds only
+(no lateral offsets, see ``model.data.generate``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import shapely
+from scipy.interpolate import CubicSpline
+from scipy.signal import savgol_filter
+
+from model.data.agents import DT_S, T0_INDEX, AgentTracks
+from model.data.geometry import box_corners, convex_overlap
+from model.data.roads import RoadMap
+from model.types import NUM_POSES, POSE_INTERVAL_S, InvalidInputError, validate_trajectory
+
+# nuPlan's get_pacifica_parameters()
+EGO_LENGTH_M = 5.176
+EGO_WIDTH_M = 2.297
+REAR_AXLE_TO_CENTER_M = 1.461
+EGO_FRONT_M = REAR_AXLE_TO_CENTER_M + EGO_LENGTH_M / 2  # rear axle to front bumper
+EGO_REAR_M = EGO_LENGTH_M / 2 - REAR_AXLE_TO_CENTER_M
+
+NUM_STATES = NUM_POSES * int(round(POSE_INTERVAL_S / DT_S)) + 1  # 41
+TTC_STEPS = np.arange(0, 10, 3)  # 0, 0.3, 0.6, 0.9 s
+STOPPED_EGO_SPEED = 5e-2  # collision classification (nuPlan)
+STOPPED_TRACK_SPEED = 5e-2
+TTC_STOPPED_SPEED = 5e-3  # PDMScorerConfig.stopped_speed_threshold
+AHEAD_DEG = 30.0  # nuPlan is_agent_ahead
+BEHIND_DEG = 150.0  # nuPlan is_agent_behind
+
+# Comfort bounds (pdm_comfort_metrics.py)
+MIN_LON_ACCEL, MAX_LON_ACCEL = -4.05, 2.40
+MAX_ABS_LAT_ACCEL = 4.89
+MAX_ABS_JERK = 8.37
+MAX_ABS_LON_JERK = 4.13
+MAX_ABS_YAW_ACCEL = 1.93
+MAX_ABS_YAW_RATE = 0.95
+
+METRIC_NAMES = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms")
+
+
+@dataclass(frozen=True)
+class PDMScorerConfig:
+    progress_weight: float = 5.0
+    ttc_weight: float = 5.0
+    comfortable_weight: float = 2.0
+    driving_direction_weight: float = 0.0
+    driving_direction_horizon_s: float = 1.0
+    driving_direction_compliance_m: float = 2.0
+    driving_direction_violation_m: float = 6.0
+    progress_distance_threshold_m: float = 5.0
+
+
+@dataclass(frozen=True)
+class ScorerContext:
+    """Everything the scorer needs about one scene, in the ego frame at t = 0.
+
+    ``agents`` is on the 10 Hz timeline of ``model.data.agents`` (t = 0 at ``T0_INDEX``; TTC reads up
+    to t = 4.9 s). ``reference_progress`` is the masked route progress (m) of the PDM-Closed-style
+    reference, the EP normaliser.
+    """
+
+    road_map: RoadMap
+    agents: AgentTracks
+    ego_velocity: np.ndarray
+    ego_acceleration: np.ndarray
+    reference_progress: float = 0.0
+
+
+@dataclass
+class PDMResult:
+    """Per-proposal sub-scores, (N,) each, plus raw progress and the simulated states."""
+
+    nc: np.ndarray
+    dac: np.ndarray
+    ddc: np.ndarray
+    ttc: np.ndarray
+    comfort: np.ndarray
+    ep: np.ndarray
+    pdms: np.ndarray
+    progress: np.ndarray
+    masked_progress: np.ndarray
+    states: np.ndarray
+    offending_agents: list[set[int]] = field(default_factory=list)
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in METRIC_NAMES}
+
+    def row(self, index: int) -> dict[str, float]:
+        return {name: float(getattr(self, name)[index]) for name in METRIC_NAMES}
+
+
+# ---------------------------------------------------------------------------------------------
+# 8 poses -> 41 states
+
+STATE_X, STATE_Y, STATE_HEADING, STATE_VX, STATE_VY, STATE_AX, STATE_AY = range(7)
+
+
+def trajectories_to_states(
+    trajectories: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray | None = None
+) -> np.ndarray:
+    """(N, 8, 3) plans -> (N, 41, 7) states [x, y, heading, vx, vy, ax, ay] at 10 Hz (module docstring).
+
+    ``velocity`` is the ego's current (vx, vy); ``acceleration`` is accepted for interface symmetry
+    (a cubic spline can clamp only one derivative at t = 0; we clamp the velocity).
+    """
+    del acceleration
+    trajectories = np.asarray(trajectories, dtype=np.float64)
+    n = trajectories.shape[0]
+    knots_t = np.arange(NUM_POSES + 1) * POSE_INTERVAL_S
+    poses = np.concatenate([np.zeros((n, 1, 3)), trajectories], axis=1)  # (N, 9, 3)
+    headings = np.unwrap(poses[..., 2], axis=1)
+    t = np.arange(NUM_STATES) * DT_S
+    start_velocity = np.broadcast_to(np.asarray(velocity, dtype=np.float64), (n, 2))
+    xy = np.moveaxis(poses[..., :2], 1, 0)  # (9, N, 2)
+    spline = CubicSpline(knots_t, xy, axis=0, bc_type=((1, start_velocity), (2, np.zeros((n, 2)))))
+    position = np.moveaxis(spline(t), 0, 1)
+    vel = np.moveaxis(spline(t, 1), 0, 1)
+    acc = np.moveaxis(spline(t, 2), 0, 1)
+    heading = CubicSpline(knots_t, headings.T, axis=0)(t).T
+    c, s = np.cos(heading), np.sin(heading)
+    states = np.empty((n, NUM_STATES, 7))
+    states[..., STATE_X] = position[..., 0]
+    states[..., STATE_Y] = position[..., 1]
+    states[..., STATE_HEADING] = heading
+    states[..., STATE_VX] = c * vel[..., 0] + s * vel[..., 1]
+    states[..., STATE_VY] = -s * vel[..., 0] + c * vel[..., 1]
+    states[..., STATE_AX] = c * acc[..., 0] + s * acc[..., 1]
+    states[..., STATE_AY] = -s * acc[..., 0] + c * acc[..., 1]
+    return states
+
+
+def ego_boxes(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (..., 4, 2: FL, RL, RR, FR) and centres (..., 2) of the ego box for rear-axle states."""
+    heading = states[..., STATE_HEADING]
+    center = states[..., :2] + REAR_AXLE_TO_CENTER_M * np.stack([np.cos(heading), np.sin(heading)], -1)
+    return box_corners(center, heading, EGO_LENGTH_M, EGO_WIDTH_M), center
+
+
+# ---------------------------------------------------------------------------------------------
+# Comfort (NAVSIM pdm_comfort_metrics, same windows, orders and bounds)
+
+
+def _within(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    return np.all((values > low) & (values < high), axis=-1)
+
+
+@lru_cache(maxsize=32)
+def _savgol_matrix(length: int, window: int, poly: int, deriv: int) -> np.ndarray:
+    """scipy's savgol_filter (mode "interp") along a length-``length`` axis, as a linear map."""
+    return savgol_filter(
+        np.eye(length), window_length=window, polyorder=poly, deriv=deriv, delta=DT_S, axis=0
+    )
+
+
+def _savgol(values: np.ndarray, window: int, poly: int, deriv: int = 0) -> np.ndarray:
+    """``savgol_filter(values, window, poly, deriv, delta=0.1, axis=-1)``, exactly, by a cached matrix."""
+    length = values.shape[-1]
+    return values @ _savgol_matrix(length, min(window, length), poly, deriv).T
+
+
+def _smoothed_acceleration(values: np.ndarray, window: int = 8) -> np.ndarray:
+    return np.round(_savgol(values, window, 2), 8)
+
+
+def _derivative(values: np.ndarray, window: int, poly: int, order: int) -> np.ndarray:
+    return _savgol(values, window, poly, order)
+
+
+def comfort_checks(states: np.ndarray) -> np.ndarray:
+    """(N, 6) booleans: lon accel, lat accel, jerk, lon jerk, yaw accel, yaw rate within bounds."""
+    n_time = states.shape[1]
+    ax, ay = states[..., STATE_AX], states[..., STATE_AY]
+    lon_accel = _smoothed_acceleration(ax, window=n_time)
+    lat_accel = _smoothed_acceleration(ay, window=n_time)
+    jerk = np.round(_derivative(_smoothed_acceleration(np.hypot(ax, ay)), n_time, 2, 1), 8)
+    lon_jerk = np.round(_derivative(_smoothed_acceleration(ax), n_time, 2, 1), 8)
+    heading = np.unwrap(states[..., STATE_HEADING], axis=-1)
+    # NAVSIM passes window_length to _extract_ego_yaw_rate, which does not forward it: window 5.
+    yaw_accel = np.round(_derivative(heading, 5, 3, 2), 8)
+    yaw_rate = np.round(_derivative(heading, 5, 2, 1), 8)
+    return np.stack(
+        [
+            _within(lon_accel, MIN_LON_ACCEL, MAX_LON_ACCEL),
+            _within(lat_accel, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
+            _within(jerk, -MAX_ABS_JERK, MAX_ABS_JERK),
+            _within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
+            _within(yaw_accel, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL),
+            _within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE),
+        ],
+        axis=-1,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Scorer
+
+
+def _relative_angle_deg(rear_axle: np.ndarray, heading: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Angle between the ego heading and the direction from the rear axle to ``target`` (nuPlan)."""
+    delta = target - rear_axle
+    norm = np.maximum(np.hypot(delta[..., 0], delta[..., 1]), 1e-9)
+    cos = (np.cos(heading) * delta[..., 0] + np.sin(heading) * delta[..., 1]) / norm
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _first_key(keys: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+    """Smallest key per group (inf for groups without entries)."""
+    first = np.full(n_groups, np.inf)
+    np.minimum.at(first, groups, keys)
+    return first
+
+
+class PDMScorer:
+    """Scores (N, 8, 3) trajectories against a ``ScorerContext`` (see the module docstring)."""
+
+    def __init__(self, config: PDMScorerConfig | None = None) -> None:
+        self.config = config or PDMScorerConfig()
+
+    def score(self, trajectories: np.ndarray, context: ScorerContext, joint: bool = False) -> PDMResult:
+        """Score plans; ``joint=True`` normalises EP by the batch's best (PDM-Closed's own scoring)."""
+        trajectories = np.asarray(trajectories, dtype=np.float64)
+        if trajectories.ndim == 2:
+            trajectories = trajectories[None]
+        if trajectories.ndim != 3 or trajectories.shape[0] == 0:
+            raise InvalidInputError(
+                "trajectories", f"expected (N, {NUM_POSES}, 3) poses, got shape {list(trajectories.shape)}"
+            )
+        for i, trajectory in enumerate(trajectories):
+            validate_trajectory(trajectory, field=f"trajectories[{i}]")
+        states = trajectories_to_states(trajectories, context.ego_velocity, context.ego_acceleration)
+        return self.score_states(states, context, joint=joint)
+
+    def score_states(self, states: np.ndarray, context: ScorerContext, joint: bool = False) -> PDMResult:
+        """Score (N, 41, 7) simulated states."""
+        n, n_time = states.shape[:2]
+        road_map = context.road_map
+        corners, centers = ego_boxes(states)
+        rear_axle, heading = states[..., :2], states[..., STATE_HEADING]
+        speed = np.hypot(states[..., STATE_VX], states[..., STATE_VY])
+
+        # ---- ego areas
+        cx, cy = corners[..., 0], corners[..., 1]
+        non_drivable = ~np.all(shapely.contains_xy(road_map.drivable_area, cx, cy), axis=-1)
+        lane_any = np.zeros((n, n_time), dtype=np.int32)
+        lane_all = np.zeros((n, n_time), dtype=bool)
+        for polygon in road_map.lane_polygons:
+            inside = shapely.contains_xy(polygon, cx, cy)
+            lane_any += inside.any(-1)
+            lane_all |= inside.all(-1)
+        multiple_lanes = (lane_any > 1) & ~lane_all
+        oncoming = ~shapely.contains_xy(road_map.route_area, centers[..., 0], centers[..., 1])
+        if road_map.intersection_area is not None:
+            in_intersection = shapely.contains_xy(
+                road_map.intersection_area, rear_axle[..., 0], rear_axle[..., 1]
+            )
+        else:
+            in_intersection = np.zeros((n, n_time), dtype=bool)
+        risky_area = multiple_lanes | non_drivable
+
+        # ---- agents over the scored horizon (+0.9 s for TTC)
+        agents = context.agents
+        horizon = n_time + TTC_STEPS[-1]
+        a_poses = agents.poses[:, T0_INDEX : T0_INDEX + horizon]
+        if a_poses.shape[1] < horizon and len(agents):
+            pad = horizon - a_poses.shape[1]
+            a_poses = np.concatenate([a_poses, np.repeat(a_poses[:, -1:], pad, axis=1)], axis=1)
+        a_vel = agents.velocities[:, T0_INDEX : T0_INDEX + horizon]
+        if a_vel.shape[1] < horizon and len(agents):
+            a_vel = np.concatenate(
+                [a_vel, np.repeat(a_vel[:, -1:], horizon - a_vel.shape[1], axis=1)], axis=1
+            )
+        a_corners = box_corners(
+            a_poses[..., :2], a_poses[..., 2], agents.sizes[:, None, 0], agents.sizes[:, None, 1]
+        )
+        a_speed = np.hypot(a_vel[..., 0], a_vel[..., 1])
+        a_static = np.array([kind == "static" for kind in agents.kinds], dtype=bool)
+        a_radius = np.hypot(agents.sizes[:, 0], agents.sizes[:, 1]) / 2
+        ego_radius = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2
+        n_agents = len(agents)
+
+        def overlaps(ego_corners: np.ndarray, ego_centers: np.ndarray, agent_time: np.ndarray):
+            """Intersecting (proposal, time, agent) triples; agent_time (T,) indexes agents' steps."""
+            if n_agents == 0:
+                empty = np.zeros(0, dtype=np.int64)
+                return empty, empty, empty
+            d = ego_centers[:, :, None, :] - a_poses[:, agent_time, :2].transpose(1, 0, 2)[None]
+            near = np.hypot(d[..., 0], d[..., 1]) <= ego_radius + a_radius[None, None, :] + 1e-6
+            p, t, a = np.nonzero(near)
+            hit = convex_overlap(ego_corners[p, t], a_corners[a, agent_time[t]])
+            return p[hit], t[hit], a[hit]
+
+        steps = np.arange(n_time)
+        # tracks already in collision at t = 0 (NAVSIM observation.collided_track_ids)
+        p0, _, a0 = overlaps(corners[:1, :1], centers[:1, :1], steps[:1])
+        initially_collided = np.zeros(n_agents, dtype=bool)
+        initially_collided[a0] = True
+
+        # ---- NC
+        p, t, a = overlaps(corners, centers, steps)
+        keep = ~initially_collided[a]
+        p, t, a = p[keep], t[keep], a[keep]
+        stopped_ego = speed[p, t] <= STOPPED_EGO_SPEED
+        stopped_track = a_static[a] | (a_speed[a, t] <= STOPPED_TRACK_SPEED)
+        angle = _relative_angle_deg(rear_axle[p, t], heading[p, t], a_poses[a, t, :2])
+        behind = angle > BEHIND_DEG
+        front_edge = corners[p, t][:, [0, 3]]
+        front = convex_overlap(front_edge, a_corners[a, t])
+        at_fault = ~stopped_ego & (stopped_track | (~behind & (front | risky_area[p, t])))
+        pair = p * max(n_agents, 1) + a
+        first_clear = _first_key(t[~at_fault].astype(float), pair[~at_fault], n * max(n_agents, 1))
+        counted = at_fault & (t < first_clear[pair])
+        nc = np.ones(n)
+        np.minimum.at(nc, p[counted], np.where(a_static[a[counted]], 0.5, 0.0))
+        offenders: list[set[int]] = [set() for _ in range(n)]
+        for pi, ai in zip(p[counted], a[counted], strict=True):
+            offenders[pi].add(int(ai))
+
+        # ---- DAC, DDC
+        dac = np.where(non_drivable.any(-1), 0.0, 1.0)
+        ddc = self._driving_direction(centers, oncoming)
+
+        # ---- TTC
+        ttc = np.ones(n)
+        keys, groups, danger = [], [], []
+        direction = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]
+        for step_index, delta in enumerate(TTC_STEPS):
+            moved = corners + (direction * delta * DT_S)[:, :, None, :]
+            moved_centers = centers + direction * delta * DT_S
+            p, t, a = overlaps(moved, moved_centers, steps + delta)
+            keep = ~initially_collided[a] & (speed[p, t] >= TTC_STOPPED_SPEED)
+            p, t, a = p[keep], t[keep], a[keep]
+            angle = _relative_angle_deg(rear_axle[p, t], heading[p, t], a_poses[a, t + delta, :2])
+            dangerous = (angle < AHEAD_DEG) | (
+                (risky_area[p, t] | in_intersection[p, t]) & (angle <= BEHIND_DEG)
+            )
+            keys.append(t * len(TTC_STEPS) + step_index)
+            groups.append(p * max(n_agents, 1) + a)
+            danger.append(dangerous)
+        keys_all = np.concatenate(keys).astype(float)
+        groups_all = np.concatenate(groups)
+        danger_all = np.concatenate(danger)
+        first_safe = _first_key(keys_all[~danger_all], groups_all[~danger_all], n * max(n_agents, 1))
+        ttc_hit = danger_all & (keys_all < first_safe[groups_all])
+        ttc[groups_all[ttc_hit] // max(n_agents, 1)] = 0.0
+        for g in groups_all[ttc_hit]:
+            offenders[g // max(n_agents, 1)].add(int(g % max(n_agents, 1)))
+
+        # ---- Progress along the route centreline (box centre, start to end)
+        ends = np.concatenate([centers[:, 0], centers[:, -1]])
+        located = shapely.line_locate_point(road_map.route_line, shapely.points(ends))
+        progress = np.clip(located[n:] - located[:n], 0.0, None)
+
+        comfort = comfort_checks(states).all(-1).astype(np.float64)
+
+        # ---- aggregate (PDMScorer._aggregate_scores)
+        cfg = self.config
+        multiplicative = nc * dac
+        masked = progress * multiplicative
+        normaliser = np.full(n, masked.max()) if joint else np.maximum(masked, context.reference_progress)
+        safe = np.maximum(normaliser, 1e-9)
+        ep = np.where(
+            normaliser > cfg.progress_distance_threshold_m,
+            masked / safe,
+            np.where(multiplicative == 0.0, 0.0, 1.0),
+        )
+        weights = np.array(
+            [cfg.progress_weight, cfg.ttc_weight, cfg.comfortable_weight, cfg.driving_direction_weight]
+        )
+        weighted = (
+            weights[0] * ep + weights[1] * ttc + weights[2] * comfort + weights[3] * ddc
+        ) / weights.sum()
+        pdms = multiplicative * weighted
+        return PDMResult(nc, dac, ddc, ttc, comfort, ep, pdms, progress, masked, states, offenders)
+
+    def _driving_direction(self, centers: np.ndarray, oncoming: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        travelled = np.zeros(oncoming.shape)
+        travelled[:, 1:] = np.linalg.norm(np.diff(centers, axis=1), axis=-1)
+        travelled[~oncoming] = 0.0
+        horizon = int(round(cfg.driving_direction_horizon_s / DT_S))
+        cumulative = np.concatenate([np.zeros((len(centers), 1)), np.cumsum(travelled, axis=1)], axis=1)
+        idx = np.arange(oncoming.shape[1])
+        window = cumulative[:, idx + 1] - cumulative[:, np.maximum(0, idx - horizon)]
+        worst = window.max(axis=1)
+        return np.where(
+            worst < cfg.driving_direction_compliance_m,
+            1.0,
+            np.where(worst < cfg.driving_direction_violation_m, 0.5, 0.0),
+        )
