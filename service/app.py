@@ -32,6 +32,7 @@ from service import health, plan
 from service.auth import ApiKeyMiddleware
 from service.errors import install_error_handlers
 from service.lifecycle import Components
+from service.limits import BodyLimitMiddleware
 from service.metrics import PlanMetrics, new_registry
 from service.planner import PlanService
 from service.schemas import PlanJsonRequest
@@ -63,7 +64,6 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
         version=API_VERSION,
         summary="World-model planning: ranked trajectories from camera frames, within a 53 ms budget.",
         lifespan=lifespan,
-        max_body_size=settings.max_body_bytes,
     )
     app.state.settings = settings
     app.state.components = components
@@ -75,7 +75,8 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
 
     # --- other parts plug in here (see the module docstring) ---
 
-    if settings.api_keys:
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.api_keys:  # outermost: unauthenticated requests are refused before anything else
         app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
     app.openapi = lambda: _openapi(app, bool(settings.api_keys))  # type: ignore[method-assign]
     return app

@@ -163,7 +163,7 @@ class LevelResult:
     def slo_percentile_ms(self, q: float) -> float:
         """Percentile of latency with every non-200 answer counted as infinitely late (the SLO view)."""
         values = np.array([1000 * s.latency_s if s.status == 200 else np.inf for s in self.samples])
-        return float(np.percentile(values, q)) if len(values) else float("nan")
+        return float(np.percentile(values, q, method="higher")) if len(values) else float("nan")
 
     def summary(self) -> dict[str, object]:
         ok = self.latencies_ms(200)

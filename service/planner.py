@@ -166,8 +166,8 @@ class PlanService:
         import torch
 
         torch.set_num_threads(self.settings.torch_threads)
-        if self._preloaded_model is not None:
-            self.engine = PlanEngine(self._preloaded_model, self.settings.resolved_checkpoint())
+        if self._preloaded_model is not None:  # the caller loaded it: only an explicit checkpoint is reported
+            self.engine = PlanEngine(self._preloaded_model, self.settings.checkpoint)
         else:
             self.engine = PlanEngine.load(self.settings)
         engine = self.engine

@@ -54,8 +54,6 @@ async def read_form(request: Request, max_files: int, max_fields: int = 16) -> F
     try:
         return await request.form(max_files=max_files, max_fields=max_fields)
     except StarletteHTTPException as error:
-        if error.status_code == 413:
-            raise
         raise ApiError(400, "malformed_multipart", str(error.detail), "body") from error
 
 

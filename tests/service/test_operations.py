@@ -1,0 +1,165 @@
+"""Probes, metrics, API keys, overload and draining, on the real app and model."""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+from fastapi.testclient import TestClient
+from service_testkit import form, frame_files, make_client, settings_for_tests
+
+from service.app import create_app
+
+
+def metric(text: str, name: str, labels: str = "") -> float:
+    match = re.search(rf"^{re.escape(name)}{re.escape(labels)} (\S+)$", text, re.MULTILINE)
+    assert match, f"{name}{labels} not exported"
+    return float(match.group(1))
+
+
+def test_health_and_readiness_of_a_started_app(client):
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200
+    body = ready.json()
+    assert body["ready"] is True and body["components"]["planner"] == {"ready": True, "reason": "ok"}
+
+
+def test_not_ready_before_the_lifespan_ran(model):
+    app = create_app(settings_for_tests(), model=model)
+    unstarted = TestClient(app)  # no context manager: the lifespan (model load, warm-up) never ran
+    assert unstarted.get("/healthz").status_code == 200
+    ready = unstarted.get("/readyz")
+    assert ready.status_code == 503 and ready.json()["components"]["planner"]["reason"] == "model not loaded"
+    response = unstarted.post("/plan", files=frame_files(), data=form())
+    assert response.status_code == 503 and response.headers["Retry-After"] == "1"
+
+
+def test_metrics_count_outcomes_and_export_histograms(client):
+    before = client.get("/metrics").text
+    assert client.post("/plan", files=frame_files(), data=form(k=2)).status_code == 200
+    assert client.post("/plan", files=frame_files(), data=form(k=99)).status_code == 422
+    text = client.get("/metrics").text
+    for outcome, delta in (("ok", 1), ("invalid", 1)):
+        labels = f'{{outcome="{outcome}"}}'
+        assert (
+            metric(text, "plan_requests_total", labels) - metric(before, "plan_requests_total", labels)
+            == delta
+        )
+    for name in (
+        "plan_request_duration_seconds",
+        "plan_queue_wait_seconds",
+        "plan_batch_exec_seconds",
+        "plan_batch_size",
+        "plan_decode_seconds",
+        "plan_batch_wait_seconds",
+    ):
+        assert metric(text, f"{name}_count") >= 1
+    assert metric(text, "plan_queue_depth") == 0
+    assert metric(text, "plan_model_ready") == 1
+    assert metric(text, "plan_batch_exec_seconds_bucket", '{le="0.053"}') >= 0
+
+
+def test_openapi_documents_both_body_variants_and_docs_are_served(client):
+    schema = client.get("/openapi.json").json()
+    content = schema["paths"]["/plan"]["post"]["requestBody"]["content"]
+    assert set(content) == {"multipart/form-data", "application/json"}
+    assert "PlanJsonRequest" in schema["components"]["schemas"]
+    assert client.get("/docs").status_code == 200
+    info = client.get("/info").json()
+    assert info["model"]["image_size"] == [64, 128] and info["batching"]["max_batch_size"] == 2
+    assert "api_keys" not in info["settings"]
+
+
+def test_overload_answers_503_at_once_and_serves_the_admitted(model):
+    # One request at a time and a queue of one: a burst of twelve must overflow it.
+    with make_client(model, max_batch_size=1, max_queue_size=1, warmup=False) as tight:
+        barrier = threading.Barrier(12)
+
+        def call(_: int):
+            barrier.wait()
+            return tight.post("/plan", files=frame_files(), data=form(k=1))
+
+        with ThreadPoolExecutor(12) as pool:
+            responses = list(pool.map(call, range(12)))
+        codes = [r.status_code for r in responses]
+        assert set(codes) <= {200, 503} and 200 in codes and 503 in codes, codes
+        for response in responses:
+            if response.status_code == 503:
+                assert response.headers["Retry-After"] == "1"
+                assert response.json()["error"]["code"] == "queue_full"
+        text = tight.get("/metrics").text
+        assert metric(text, "plan_requests_total", '{outcome="rejected_queue_full"}') == codes.count(503)
+        assert metric(text, "plan_requests_total", '{outcome="ok"}') == codes.count(200)
+
+
+def test_draining_drops_readiness_and_refuses_new_work(model):
+    with make_client(model, warmup=False) as draining:
+        planner = draining.app.state.planner
+        assert draining.post("/plan", files=frame_files(), data=form()).status_code == 200
+        draining.portal.call(planner.stop)  # what the lifespan does on shutdown
+        ready = draining.get("/readyz")
+        assert ready.status_code == 503
+        assert ready.json()["components"]["planner"]["reason"] == "batcher not running"
+        refused = draining.post("/plan", files=frame_files(), data=form())
+        assert refused.status_code == 503 and refused.json()["error"]["code"] == "not_accepting"
+
+
+def test_shutdown_finishes_in_flight_requests(model):
+    results = []
+    with make_client(model, warmup=False, max_batch_size=1) as closing:
+
+        def call(_: int):
+            results.append(closing.post("/plan", files=frame_files(), data=form(k=1)).status_code)
+
+        workers = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join()
+    assert results == [200, 200, 200, 200]
+
+
+KEY = "test-key-0123456789"
+
+
+def test_api_keys_guard_every_route_but_the_probes(model, caplog):
+    caplog.set_level(logging.DEBUG)
+    with make_client(model, api_keys=(KEY, "second-key-abcdef"), warmup=False) as guarded:
+        assert guarded.get("/healthz").status_code == 200
+        assert guarded.get("/readyz").status_code == 200
+        for path in ("/metrics", "/docs", "/openapi.json", "/info", "/nowhere"):
+            refused = guarded.get(path)
+            assert refused.status_code == 401, path
+            assert refused.headers["WWW-Authenticate"] == "Bearer"
+            assert refused.json()["error"]["field"] == "Authorization"
+        missing = guarded.post("/plan", files=frame_files(), data=form())
+        assert missing.status_code == 401 and "missing" in missing.json()["error"]["reason"]
+        wrong = guarded.post(
+            "/plan", files=frame_files(), data=form(), headers={"Authorization": "Bearer nope"}
+        )
+        assert wrong.status_code == 401 and wrong.json()["error"]["reason"] == "unknown API key"
+        basic = guarded.get("/metrics", headers={"Authorization": f"Basic {KEY}"})
+        assert basic.status_code == 401
+        ok = guarded.post(
+            "/plan", files=frame_files(), data=form(), headers={"Authorization": f"Bearer {KEY}"}
+        )
+        assert ok.status_code == 200, ok.text
+        assert (
+            guarded.get("/metrics", headers={"Authorization": "Bearer second-key-abcdef"}).status_code == 200
+        )
+        schema = guarded.get("/openapi.json", headers={"Authorization": f"Bearer {KEY}"}).json()
+        assert schema["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+        settings = guarded.app.state.settings
+    assert KEY not in repr(settings) and KEY not in str(settings.public_view())
+    assert KEY not in caplog.text
+
+
+def test_api_keys_from_the_environment(monkeypatch):
+    from service.settings import Settings
+
+    monkeypatch.setenv("WORLDDRIVE_API_KEYS", f" {KEY} , second-key-abcdef ,")
+    keys = [key.get_secret_value() for key in Settings(_env_file=None).api_keys]
+    assert keys == [KEY, "second-key-abcdef"]
