@@ -36,6 +36,7 @@ class AgentTracks:
 
     ``poses`` (A, T, 3) are box centres and headings, ``velocities`` (A, T, 2) in that frame,
     ``sizes`` (A, 3) length, width, height, ``kinds`` "vehicle" or "static", ``colors`` (A, 3) RGB.
+    ``valid`` (A, T) marks steps where a track exists (None: always; procedural agents always do).
     """
 
     ids: tuple[str, ...]
@@ -44,6 +45,7 @@ class AgentTracks:
     velocities: np.ndarray
     sizes: np.ndarray
     colors: np.ndarray
+    valid: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -57,6 +59,7 @@ class AgentTracks:
             velocities=self.velocities[keep],
             sizes=self.sizes[keep],
             colors=self.colors[keep],
+            valid=None if self.valid is None else self.valid[keep],
         )
 
     @staticmethod

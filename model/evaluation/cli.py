@@ -24,6 +24,9 @@ def register(cli) -> None:
         default=4096,
         help="train samples whose expert trajectories the 256-anchor k-means is fitted on (default 4096)",
     )
+    parser.add_argument(
+        "--num-anchors", type=_positive, default=256, help="k-means vocabulary size (default 256)"
+    )
     parser.add_argument("--cache-dir", default="var/cache", help="where fitted anchors are cached")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
 
@@ -42,7 +45,10 @@ def _baselines(args: argparse.Namespace) -> int:
     from model.evaluation.runner import evaluate, format_table
 
     t0 = time.perf_counter()
-    anchors = train_anchors(args.vocabulary_samples, cache_dir=args.cache_dir)
+    if args.vocabulary_samples < args.num_anchors:
+        print(f"--vocabulary-samples must be at least --num-anchors ({args.num_anchors})", file=sys.stderr)
+        return 2
+    anchors = train_anchors(args.vocabulary_samples, args.num_anchors, cache_dir=args.cache_dir)
     vocabulary_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     samples = list(iter_split(args.split, args.samples))
@@ -53,6 +59,7 @@ def _baselines(args: argparse.Namespace) -> int:
             "split": args.split,
             "samples": len(samples),
             "vocabulary_samples": args.vocabulary_samples,
+            "num_anchors": len(anchors),
             "seconds": {"vocabulary": vocabulary_s, "generate": generate_s},
             "planners": {
                 r.name: {
@@ -69,7 +76,9 @@ def _baselines(args: argparse.Namespace) -> int:
     print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
     print(format_table(reports))
     print()
-    print(f"anchors (k-means on {args.vocabulary_samples} train experts, cached): {vocabulary_s:.1f} s")
+    print(
+        f"{len(anchors)} anchors (k-means on {args.vocabulary_samples} train experts): {vocabulary_s:.1f} s"
+    )
     print(f"generate {len(samples)} {args.split} samples: {generate_s:.1f} s")
     for r in reports:
         print(f"{r.name:<20} plan {r.plan_seconds:7.2f} s   score {r.score_seconds:7.2f} s")
