@@ -10,6 +10,9 @@ Semantics (serving-reference section 6.1):
   request miss its deadline). While a batch runs, the next one keeps growing in the queue.
 * Before launch, requests whose client left (their future was cancelled) are dropped, and requests
   that can no longer finish by their deadline are shed with :class:`Rejected`.
+* An idle batcher (empty queue, nothing running) admits a request even when the cost model predicts
+  a miss, and runs it unless its deadline has passed: otherwise a slow spell of a shared CPU could
+  leave a stale estimate refusing all traffic for ever, with no new measurement to correct it.
 * ``run_batch`` returns one result (or exception) per input. If it raises for the whole batch, every
   request is retried alone so one bad input never fails its batch-mates.
 * Batch execution time is learnt per batch size (:class:`BatchCostModel`), seeded by :meth:`calibrate`
@@ -121,6 +124,7 @@ class _Pending(Generic[PayloadT, ResultT]):
     arrival: float
     deadline: float
     launched_at: float = field(default=0.0)
+    probe: bool = False  # admitted to an idle batcher despite a pessimistic prediction
 
 
 def _send(item: _Pending, value: object, error: BaseException | None) -> None:
@@ -226,19 +230,21 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             payload=payload, future=loop.create_future(), loop=loop, arrival=now, deadline=deadline
         )
         with self._cond:
+            finish = self._predicted_finish(now, len(self._queue))
+            idle = not self._queue and not self._in_flight
             if not self.accepting:
-                code, reason = (
-                    REJECT_NOT_ACCEPTING,
-                    "the service is not accepting requests (starting or draining)",
-                )
+                code, reason = REJECT_NOT_ACCEPTING, "not accepting requests (starting or draining)"
             elif len(self._queue) >= self.max_queue_size:
                 code, reason = REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
-            elif (finish := self._predicted_finish(now, len(self._queue))) > deadline:
+            elif finish > deadline and (not idle or now >= deadline):
                 code, reason = (
                     REJECT_DEADLINE,
-                    (f"predicted to finish {1000 * (finish - deadline):.1f} ms after its deadline"),
+                    f"predicted to finish {1000 * (finish - deadline):.1f} ms late",
                 )
             else:
+                # An idle batcher always takes a request (it starts at once): the cost model keeps
+                # learning, so one slow spell cannot leave it refusing everything on a stale estimate.
+                item.probe = finish > deadline
                 code = reason = ""
                 self._queue.append(item)
                 depth = len(self._queue)
@@ -319,7 +325,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
                 item = self._queue.popleft()
                 if item.future.cancelled():
                     dropped.append((item, "cancelled"))
-                elif expected_end > item.deadline:
+                elif now > item.deadline or (expected_end > item.deadline and not item.probe):
                     dropped.append((item, REJECT_EXPIRED))
                 else:
                     item.launched_at = now

@@ -135,17 +135,42 @@ async def test_full_queue_is_rejected_at_once():
 @pytest.mark.asyncio
 async def test_predicted_deadline_miss_is_rejected_at_admission():
     fn = Recorder()
+    fn.release.clear()
     cost = BatchCostModel()
-    cost.observe(1, 0.5)  # the model is known to take 500 ms
-    batcher = make(fn, cost_model=cost)
+    cost.observe(1, 0.5)  # the function is believed to take 500 ms
+    batcher = make(fn, cost_model=cost, max_batch_size=1)
     try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)
         with pytest.raises(Rejected) as rejected:
-            await batcher.submit(1, time.monotonic() + 0.1)
+            await batcher.submit(2, time.monotonic() + 0.1)  # behind a 500 ms batch: hopeless
         assert rejected.value.code == REJECT_DEADLINE
-        value, _ = await batcher.submit(2, time.monotonic() + 5.0)  # a looser deadline is admitted
+        looser = asyncio.ensure_future(batcher.submit(3, time.monotonic() + 5.0))
+        fn.release.set()
+        await blocker
+        value, _ = await looser
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert value == pytest.approx(fn.expected(3)) and fn.batches == [[1], [3]]
+
+
+@pytest.mark.asyncio
+async def test_an_idle_batcher_still_runs_requests_after_a_slow_spell():
+    cost = BatchCostModel()
+    cost.observe(1, 5.0)  # a stale estimate from a loaded machine: 5 s per batch
+    fn = Recorder()
+    batcher = make(fn, cost_model=cost, max_batch_size=1)
+    try:
+        for p in range(1, 20):  # each arrives to an idle batcher, runs, and corrects the estimate
+            value, _ = await batcher.submit(p, time.monotonic() + 1.0)
+            assert value == pytest.approx(fn.expected(p))
+        with pytest.raises(Rejected) as rejected:
+            await batcher.submit(99, time.monotonic() - 0.001)  # already past its deadline
     finally:
         batcher.stop()
-    assert value == pytest.approx(fn.expected(2)) and fn.batches == [[2]]
+    assert cost.estimate(1) < 1.0  # the running median forgot the spell
+    assert rejected.value.code == REJECT_DEADLINE
 
 
 @pytest.mark.asyncio

@@ -314,10 +314,11 @@ def test_a_shorter_client_deadline_that_cannot_be_met_is_a_503_at_once(client):
 def test_a_longer_client_deadline_does_not_extend_the_budget(model):
     from service_testkit import make_client
 
-    with make_client(model, latency_budget_ms=5.0, response_margin_ms=0.0, warmup=True) as tight:
+    # A 1 us budget has passed before the request is even parsed: a longer header must not revive it.
+    with make_client(model, latency_budget_ms=0.001, response_margin_ms=0.0, warmup=False) as tight:
         response = tight.post("/plan", files=frame_files(), data=form(), headers={"X-Deadline-Ms": "60000"})
-    assert response.status_code == 503  # the model alone takes longer than 5 ms
-    assert response.json()["error"]["code"] in {"deadline_unmeetable", "deadline_expired"}
+    assert response.status_code == 503
+    assert response.json()["error"]["code"] == "deadline_unmeetable"
 
 
 def test_wrong_method_and_unknown_path_use_the_error_format(client):
