@@ -74,6 +74,13 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
     app.include_router(plan.router)
 
     # --- other parts plug in here (see the module docstring) ---
+    from service.simulate import SimulationJobs
+    from service.simulate import router as simulate_router
+
+    simulation = SimulationJobs(settings, registry, planner)
+    components.add(simulation)
+    app.state.simulation = simulation
+    app.include_router(simulate_router)
 
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.api_keys:  # outermost: unauthenticated requests are refused before anything else

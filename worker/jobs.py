@@ -140,6 +140,7 @@ class Job:
     queue_position: int | None = None
     video_bytes: int | None = None
     reclaims: int = 0
+    worker_id: str | None = None  # the worker holding (or last holding) the lease
 
 
 @dataclass(frozen=True)

@@ -284,6 +284,7 @@ class SimulationWorker:
                 continue
             data = encode_mp4(video, spec.fps)
             if self.queue.complete(lease, data):
+                log.info("job %s succeeded (attempt %d)", lease.job_id, lease.attempt)
                 batch.drop(lease.job_id, "succeeded")
             else:
                 batch.drop(lease.job_id, "lost")

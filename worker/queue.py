@@ -153,14 +153,20 @@ class JobQueue(abc.ABC):
         """Release connections."""
 
 
-def open_queue(url: str | None, data_dir: str | Path, config: QueueConfig | None = None) -> JobQueue:
-    """The backend named by ``url``: ``redis://`` / ``rediss://`` / ``unix://`` for Redis Streams,
-    ``sqlite:///path/to/jobs.db`` for a given file, and None or ``""`` for SQLite in ``data_dir``."""
+def open_queue(
+    url: str | None,
+    data_dir: str | Path,
+    config: QueueConfig | None = None,
+    redis_prefix: str | None = None,
+) -> JobQueue:
+    """The backend named by ``url``: ``redis://`` / ``rediss://`` / ``unix://`` for Redis Streams
+    (keys under ``redis_prefix``), ``sqlite:///path/to/jobs.db`` for a given file, and None or ``""``
+    for SQLite in ``data_dir``."""
     config = config or QueueConfig()
     if url and url.startswith(("redis://", "rediss://", "unix://")):
-        from worker.redis_queue import RedisJobQueue
+        from worker.redis_queue import DEFAULT_PREFIX, RedisJobQueue
 
-        return RedisJobQueue(url, config)
+        return RedisJobQueue(url, config, prefix=redis_prefix or DEFAULT_PREFIX)
     if not url:
         from worker.sqlite_queue import SQLiteJobQueue
 
@@ -171,3 +177,13 @@ def open_queue(url: str | None, data_dir: str | Path, config: QueueConfig | None
         path = Path(url.removeprefix("sqlite:///"))
         return SQLiteJobQueue(path, path.parent / "videos", config)
     raise ValueError(f"unsupported queue URL {url!r}; use redis://host:6379/0 or sqlite:///path/jobs.db")
+
+
+def open_queue_from_settings(settings: object) -> JobQueue:
+    """The queue a ``service.settings.Settings`` names (``queue_url``, ``data_dir``, ``simulation_*``)."""
+    config = QueueConfig(
+        lease_s=settings.simulation_lease_s,
+        max_attempts=settings.simulation_max_attempts,
+        retention_s=settings.simulation_retention_s,
+    )
+    return open_queue(settings.queue_url, settings.data_dir, config, settings.queue_key_prefix)

@@ -325,6 +325,7 @@ class RedisJobQueue(JobQueue):
             error=JobError(code, _text(get("error_message")) or "") if code else None,
             cancel_requested=get("cancel_requested") == b"1",
             video_bytes=int(get("video_bytes")) if get("video_bytes") else None,
+            worker_id=_text(get("worker_id")),
         )
         if status is JobStatus.QUEUED:
             job.queue_position = self.redis.zrank(self._key("queued", spec.preset), job_id)

@@ -38,16 +38,18 @@ class ModelRunner:
         self.preset = str(model.config.preset)
 
     @classmethod
-    def load(cls, checkpoint: str | Path | None, preset: str, seed: int = 0) -> ModelRunner:
+    def load(
+        cls, checkpoint: str | Path | None, preset: str, seed: int = 0, device: str = "cpu"
+    ) -> ModelRunner:
         """The checkpoint's model, or (with a warning) a seeded random-init model of ``preset``, as the
         planning service loads it."""
         from model.worlddrive import WorldDrive
 
         if checkpoint is not None:
             log.info("loading checkpoint %s", checkpoint)
-            return cls(WorldDrive.from_pretrained(checkpoint))
+            return cls(WorldDrive.from_pretrained(checkpoint, device=device))
         log.warning("no checkpoint given: simulating with a random-init %r model (seed %d)", preset, seed)
-        return cls(WorldDrive.from_preset(preset, seed=seed))
+        return cls(WorldDrive.from_preset(preset, seed=seed, device=device))
 
     @property
     def image_size(self) -> tuple[int, int]:

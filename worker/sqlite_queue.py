@@ -65,7 +65,7 @@ CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (status, expires_at);
 _COLUMNS = (
     "id, status, preset, height, width, steps, seed, fps, created_at, started_at, finished_at, expires_at, "
     "progress_step, progress_total, attempts, reclaims, cancel_requested, error_code, error_message, "
-    "video_bytes, seq"
+    "video_bytes, worker_id, seq"
 )
 _CLAIMABLE = "(status = 'queued' OR (status = 'running' AND lease_expires_at < :now))"
 
@@ -154,6 +154,7 @@ class SQLiteJobQueue(JobQueue):
             error=error,
             cancel_requested=bool(row["cancel_requested"]),
             video_bytes=row["video_bytes"],
+            worker_id=row["worker_id"],
         )
         if status is JobStatus.QUEUED:
             ahead = self._read(

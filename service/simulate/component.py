@@ -1,0 +1,194 @@
+"""The ``/simulate`` lifespan component: the job queue, its health, its metrics, and the embedded worker.
+
+``worlddrive serve`` needs no other server: by default the queue is SQLite in ``data_dir`` and this
+component runs ``worlddrive worker`` as a child process (``simulation_worker="process"``). The child
+starts as soon as the queue holds a job (checked every second, so jobs left from before a restart
+are picked up too; a deployment that never simulates never loads a second model), is restarted with
+backoff if it dies, and is stopped with SIGTERM (it finishes or releases its batch) on shutdown.
+
+Why a child process rather than a thread: TA-DiT denoising is long, Python-heavy work. In the
+service's process it would hold the GIL between ops and share torch's one intra-op thread pool with
+``/plan``'s inference thread, so planning latency would swing with every simulation step. A child
+has its own interpreter and its own ``torch.set_num_threads`` (``simulation_worker_threads``), a
+crash or OOM there cannot take the API down, and it is the same program as a scale-out worker, so
+one code path is tested. The cost is a second copy of the model in memory and a few seconds of start.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Gauge
+
+from worker.queue import JobQueue, QueueStats, QueueUnavailableError, open_queue_from_settings
+
+log = logging.getLogger(__name__)
+
+HEALTH_INTERVAL_S = 1.0
+RESTART_BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0)
+
+
+class SimulationMetrics:
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.submitted = Counter("sim_jobs_submitted", "simulation jobs accepted", registry=registry)
+        self.replayed = Counter(
+            "sim_jobs_idempotent_replays", "POST /simulate answered with an existing job", registry=registry
+        )
+        self.canceled = Counter(
+            "sim_cancel_requests", "cancel requests by job phase", ["phase"], registry=registry
+        )
+        self.queue_depth = Gauge("sim_queue_depth", "jobs by status", ["status"], registry=registry)
+        self.oldest_queued = Gauge(
+            "sim_oldest_queued_age_seconds", "age of the oldest queued job (0 when none)", registry=registry
+        )
+        self.queue_up = Gauge("sim_queue_up", "1 when the job queue's storage answers", registry=registry)
+        self.worker_restarts = Counter(
+            "sim_worker_restarts", "embedded worker processes restarted after exiting", registry=registry
+        )
+        self.worker_up = Gauge(
+            "sim_embedded_worker_up", "1 while the embedded worker runs", registry=registry
+        )
+
+
+class SimulationJobs:
+    """Lifespan component for the simulation jobs (see the module docstring)."""
+
+    name = "simulation"
+
+    def __init__(self, settings: Any, registry: CollectorRegistry, planner: Any | None = None) -> None:
+        self.settings = settings
+        self.metrics = SimulationMetrics(registry)
+        self.planner = planner
+        self.queue: JobQueue | None = None
+        self._queue_ok = False
+        self._queue_reason = "not started"
+        self._tasks: list[asyncio.Task] = []
+        self._worker: subprocess.Popen | None = None
+        self._stopping = False
+
+    # --- what the routes need -------------------------------------------------------------------
+
+    def job_shape(self) -> tuple[str, tuple[int, int], int]:
+        """(preset, world-model image size, default steps) of the model the workers run."""
+        engine = getattr(self.planner, "engine", None)
+        if engine is not None:
+            model = engine.model
+            return (
+                str(model.config.preset),
+                tuple(model.world_model_image_size),
+                model.default_simulation_steps,
+            )
+        from model.presets import get_config
+
+        config = get_config(self.settings.preset)
+        return config.preset, tuple(config.world_model_image_size), config.default_simulation_steps
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        self.queue = await asyncio.to_thread(open_queue_from_settings, self.settings)
+        await self._check_queue()
+        self._tasks.append(asyncio.create_task(self._monitor(), name="simulation-queue-monitor"))
+
+    async def stop(self) -> None:
+        self._stopping = True
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks.clear()
+        if self._worker is not None:
+            await asyncio.to_thread(self._stop_worker, self._worker)
+            self._worker = None
+        if self.queue is not None:
+            self.queue.close()
+
+    def readiness(self) -> tuple[bool, str]:
+        return (True, "ok") if self._queue_ok else (False, self._queue_reason)
+
+    # --- queue health and gauges ----------------------------------------------------------------
+
+    async def _check_queue(self) -> QueueStats | None:
+        assert self.queue is not None
+        try:
+            stats = await asyncio.to_thread(self.queue.stats)
+        except QueueUnavailableError as error:
+            self._queue_ok, self._queue_reason = False, f"job queue unreachable: {error}"
+            self.metrics.queue_up.set(0)
+            return None
+        self._queue_ok, self._queue_reason = True, "ok"
+        self.metrics.queue_up.set(1)
+        self.metrics.queue_depth.labels("queued").set(stats.queued)
+        self.metrics.queue_depth.labels("running").set(stats.running)
+        self.metrics.oldest_queued.set(stats.oldest_queued_age_s or 0.0)
+        return stats
+
+    async def _monitor(self) -> None:
+        restarts = 0
+        while True:
+            stats = await self._check_queue()
+            if self.settings.simulation_worker == "process" and not self._stopping:
+                if self._worker is None and stats is not None and (stats.queued or stats.running):
+                    self._spawn_worker()
+                elif self._worker is not None and self._worker.poll() is not None:
+                    self.metrics.worker_up.set(0)
+                    delay = RESTART_BACKOFF_S[min(restarts, len(RESTART_BACKOFF_S) - 1)]
+                    log.error(
+                        "embedded simulation worker exited with %s; restarting in %.0f s",
+                        self._worker.returncode,
+                        delay,
+                    )
+                    await asyncio.sleep(delay)
+                    restarts += 1
+                    self.metrics.worker_restarts.inc()
+                    self._spawn_worker()
+            await asyncio.sleep(HEALTH_INTERVAL_S)
+
+    # --- the embedded worker --------------------------------------------------------------------
+
+    def _worker_command(self) -> list[str]:
+        settings = self.settings
+        command = [
+            sys.executable, "-m", "worlddrive.cli", "worker",
+            "--data-dir", str(settings.data_dir),
+            "--queue-key-prefix", settings.queue_key_prefix,
+            "--lease-s", str(settings.simulation_lease_s),
+            "--max-attempts", str(settings.simulation_max_attempts),
+            "--retention-s", str(settings.simulation_retention_s),
+            "--max-batch", str(settings.simulation_max_batch),
+            "--threads", str(settings.simulation_worker_threads),
+            "--drain-timeout-s", str(settings.simulation_drain_timeout_s),
+            "--preset", settings.preset,
+            "--seed", str(settings.seed),
+        ]  # fmt: skip
+        if settings.queue_url:
+            command += ["--queue-url", settings.queue_url]
+        checkpoint = settings.resolved_checkpoint()
+        if checkpoint is not None:
+            command += ["--checkpoint", str(checkpoint)]
+        return command
+
+    def _spawn_worker(self) -> None:
+        self._worker = subprocess.Popen(self._worker_command(), env=dict(os.environ))
+        self.metrics.worker_up.set(1)
+        log.info("embedded simulation worker started (pid %d)", self._worker.pid)
+
+    def _stop_worker(self, process: subprocess.Popen) -> None:
+        """SIGTERM (the worker finishes or releases its batch), then SIGKILL after the drain timeout."""
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=self.settings.simulation_drain_timeout_s + 10)
+            except subprocess.TimeoutExpired:
+                log.warning("embedded simulation worker did not stop; killing it")
+                process.kill()
+                process.wait()
+        self.metrics.worker_up.set(0)

@@ -1,0 +1,148 @@
+"""``worlddrive worker`` (a standalone simulation worker), ``worlddrive bench simulate`` (batched vs
+sequential throughput) and ``worlddrive bench simulate-faults`` (kill -9 trials).
+
+Options default to the service's ``WORLDDRIVE_*`` settings (service/settings.py), so a worker started
+beside ``worlddrive serve`` uses the same queue, model and policy. Heavy imports live in the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+
+
+def register(cli) -> None:
+    """Add the worker's commands to the ``worlddrive`` command line."""
+    worker = cli.add_command(
+        "worker",
+        "run a simulation worker: claims batches of /simulate jobs and writes their videos",
+        _worker,
+    )
+    _queue_arguments(worker)
+    _model_arguments(worker)
+    worker.add_argument(
+        "--max-batch", type=int, help="jobs denoised as one batch (WORLDDRIVE_SIMULATION_MAX_BATCH)"
+    )
+    worker.add_argument("--threads", type=int, help="torch threads (WORLDDRIVE_SIMULATION_WORKER_THREADS)")
+    worker.add_argument("--worker-id", help="consumer name (default host:pid:random)")
+    worker.add_argument("--poll-interval-s", type=float, default=0.25, help="wait between empty claims")
+    worker.add_argument(
+        "--drain-timeout-s", type=float, help="on SIGTERM finish the batch only if it can end within this"
+    )
+
+    bench = cli.add_command(
+        "simulate",
+        "simulation jobs per minute, batched vs sequential, and time per denoising step",
+        _bench,
+        group="bench",
+    )
+    bench.add_argument("--preset", default=None, help="model preset (default: cpu; paper on CUDA)")
+    bench.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    bench.add_argument("--jobs", type=int, default=8, help="jobs per round")
+    bench.add_argument("--batch", type=int, default=4, help="batch size of the batched rounds")
+    bench.add_argument("--steps", type=int, default=None, help="denoising steps (default: the preset's)")
+    bench.add_argument("--rounds", type=int, default=2, help="alternating sequential/batched rounds")
+    bench.add_argument("--threads", type=int, default=2, help="torch threads")
+    bench.add_argument("--backend", choices=("sqlite", "redis"), default="sqlite")
+    bench.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
+    bench.add_argument("--json", dest="json_path", help="also write the results here")
+
+    faults = cli.add_command(
+        "simulate-faults",
+        "kill -9 trials: workers are killed mid-job; every job must finish exactly once",
+        _faults,
+        group="bench",
+    )
+    faults.add_argument("--trials", type=int, default=20)
+    faults.add_argument("--backend", choices=("sqlite", "redis", "both"), default="both")
+    faults.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
+    faults.add_argument("--jobs-per-trial", type=int, default=3)
+    faults.add_argument("--steps", type=int, default=60, help="denoising steps per job (long enough to kill)")
+    faults.add_argument("--lease-s", type=float, default=2.0)
+    faults.add_argument("--json", dest="json_path", help="also write the results here")
+
+
+def _queue_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--queue-url", help="redis://... or sqlite:///path (WORLDDRIVE_QUEUE_URL)")
+    parser.add_argument("--data-dir", help="SQLite database and videos (WORLDDRIVE_DATA_DIR)")
+    parser.add_argument("--queue-key-prefix", help="Redis key prefix (WORLDDRIVE_QUEUE_KEY_PREFIX)")
+    parser.add_argument("--lease-s", type=float, help="lease length (WORLDDRIVE_SIMULATION_LEASE_S)")
+    parser.add_argument("--max-attempts", type=int, help="attempts cap (WORLDDRIVE_SIMULATION_MAX_ATTEMPTS)")
+    parser.add_argument(
+        "--retention-s", type=float, help="video retention (WORLDDRIVE_SIMULATION_RETENTION_S)"
+    )
+
+
+def _model_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", help="checkpoint directory (WORLDDRIVE_CHECKPOINT)")
+    parser.add_argument(
+        "--preset", help="preset of a random-init model when no checkpoint (WORLDDRIVE_PRESET)"
+    )
+    parser.add_argument("--seed", type=int, help="seed of that random-init model (WORLDDRIVE_SEED)")
+    parser.add_argument("--device", default="cpu", help="torch device")
+
+
+def _settings_with(args: argparse.Namespace):
+    """The service settings with the command line's overrides applied."""
+    from service.settings import Settings
+
+    overrides = {
+        "queue_url": args.queue_url,
+        "data_dir": args.data_dir,
+        "queue_key_prefix": args.queue_key_prefix,
+        "simulation_lease_s": args.lease_s,
+        "simulation_max_attempts": args.max_attempts,
+        "simulation_retention_s": args.retention_s,
+        "checkpoint": args.checkpoint,
+        "preset": args.preset,
+        "seed": args.seed,
+        "simulation_max_batch": args.max_batch,
+        "simulation_worker_threads": args.threads,
+        "simulation_drain_timeout_s": args.drain_timeout_s,
+    }
+    return Settings(**{name: value for name, value in overrides.items() if value is not None})
+
+
+def _worker(args: argparse.Namespace) -> int:
+    import torch
+
+    from worker.loop import SimulationWorker, WorkerOptions
+    from worker.queue import open_queue_from_settings
+    from worker.runner import ModelRunner
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = _settings_with(args)
+    torch.set_num_threads(settings.simulation_worker_threads)
+    queue = open_queue_from_settings(settings)
+    runner = ModelRunner.load(settings.resolved_checkpoint(), settings.preset, settings.seed, args.device)
+    worker = SimulationWorker(
+        queue,
+        runner,
+        args.worker_id,
+        WorkerOptions(
+            max_batch=settings.simulation_max_batch,
+            poll_interval_s=args.poll_interval_s,
+            drain_timeout_s=settings.simulation_drain_timeout_s,
+        ),
+    )
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: worker.request_stop())
+    logging.getLogger(__name__).info("worker %s ready", worker.worker_id)
+    try:
+        worker.run()
+    finally:
+        queue.close()
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from worker.bench import run_simulate_bench
+
+    return run_simulate_bench(args)
+
+
+def _faults(args: argparse.Namespace) -> int:
+    from worker.faults import run_fault_trials
+
+    return run_fault_trials(args)
