@@ -218,6 +218,32 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         return len(self._queue)
 
     # ----------------------------------------------------------------- requests
+    def check_admission(self, deadline: float) -> None:
+        """Raise :class:`Rejected` now if a request with ``deadline`` would be refused.
+
+        Lets a caller shed load before it spends time parsing and decoding the request; ``submit``
+        decides again when the request is actually queued.
+        """
+        with self._cond:
+            code, reason = self._refusal(time.monotonic(), deadline)
+        if code:
+            if self.observer:
+                self.observer.on_rejected(code)
+            raise Rejected(code, reason)
+
+    def _refusal(self, now: float, deadline: float) -> tuple[str, str]:
+        # Holding self._cond. An idle batcher always takes a request (it starts at once): the cost
+        # model keeps learning, so one slow spell cannot leave it refusing everything on a stale estimate.
+        if not self.accepting:
+            return REJECT_NOT_ACCEPTING, "not accepting requests (starting or draining)"
+        if len(self._queue) >= self.max_queue_size:
+            return REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
+        finish = self._predicted_finish(now, len(self._queue))
+        idle = not self._queue and not self._in_flight
+        if finish > deadline and (not idle or now >= deadline):
+            return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
+        return "", ""
+
     async def submit(self, payload: PayloadT, deadline: float) -> tuple[ResultT, BatchStats]:
         """Run ``payload`` in a batch and return its result, or raise :class:`Rejected`.
 
@@ -230,22 +256,9 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             payload=payload, future=loop.create_future(), loop=loop, arrival=now, deadline=deadline
         )
         with self._cond:
-            finish = self._predicted_finish(now, len(self._queue))
-            idle = not self._queue and not self._in_flight
-            if not self.accepting:
-                code, reason = REJECT_NOT_ACCEPTING, "not accepting requests (starting or draining)"
-            elif len(self._queue) >= self.max_queue_size:
-                code, reason = REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
-            elif finish > deadline and (not idle or now >= deadline):
-                code, reason = (
-                    REJECT_DEADLINE,
-                    f"predicted to finish {1000 * (finish - deadline):.1f} ms late",
-                )
-            else:
-                # An idle batcher always takes a request (it starts at once): the cost model keeps
-                # learning, so one slow spell cannot leave it refusing everything on a stale estimate.
-                item.probe = finish > deadline
-                code = reason = ""
+            code, reason = self._refusal(now, deadline)
+            if not code:
+                item.probe = self._predicted_finish(now, len(self._queue)) > deadline
                 self._queue.append(item)
                 depth = len(self._queue)
                 self._cond.notify()

@@ -32,6 +32,13 @@ def register(cli) -> None:
     bench.add_argument("--k", type=int, default=5)
     bench.add_argument("--frame-size", default="256x512", help="HxW of the JPEG frames sent")
     bench.add_argument("--json", default=None, help="also write the report here")
+    bench.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="environment of the started servers (repeatable), e.g. WORLDDRIVE_TORCH_THREADS=1",
+    )
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -78,7 +85,8 @@ def _bench_plan(args: argparse.Namespace) -> int:
         frame_width=width,
     )
     modes = [mode.strip() for mode in args.modes.split(",") if mode.strip()]
-    report = run(args.url, modes, options, server_env={})
+    server_env = dict(item.split("=", 1) for item in args.server_env)
+    report = run(args.url, modes, options, server_env=server_env)
     text = json.dumps(report, indent=1)
     print(text)
     if args.json:

@@ -199,11 +199,19 @@ async def plan(
     metrics = planner.metrics
     metrics.inflight.inc()
     try:
+        # 0. Shed load first: an overloaded (or not yet ready) service answers 503 before reading the body.
+        budget_ms = (
+            settings.latency_budget_ms
+            if deadline_ms is None
+            else min(deadline_ms, settings.latency_budget_ms)
+        )
+        deadline = arrival + (budget_ms - settings.response_margin_ms) / 1000
+        planner.check_admission(deadline)
+        engine = planner.engine
+        assert engine is not None
+
         # 1. Prepare: parse and validate everything before queueing anything.
         blobs, ego, k = await _read_request(request, settings.default_k)
-        engine = planner.engine
-        if engine is None or not planner.warmed_up:
-            raise ApiError(503, "not_ready", "the model is still loading", headers={"Retry-After": "1"})
 
         def decode() -> tuple[list[np.ndarray], object]:
             images = decode_frames(
@@ -217,12 +225,6 @@ async def plan(
         metrics.decode.observe(decode_s)
 
         # 2. Submit: the deadline is the budget from arrival; the client may only shorten it.
-        budget_ms = (
-            settings.latency_budget_ms
-            if deadline_ms is None
-            else min(deadline_ms, settings.latency_budget_ms)
-        )
-        deadline = arrival + (budget_ms - settings.response_margin_ms) / 1000
         work = asyncio.ensure_future(planner.submit(PlanInput(frames, ego.to_vector(), k), deadline))
         result, stats = await _await_unless_disconnected(request, work)
 

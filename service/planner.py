@@ -203,6 +203,14 @@ class PlanService:
             return False, "draining"
         return True, "ok"
 
+    def check_admission(self, deadline: float) -> None:
+        """Raise ``service.batcher.Rejected`` at once if a request with ``deadline`` would be refused."""
+        if self.batcher is None:
+            from service.batcher import REJECT_NOT_ACCEPTING, Rejected
+
+            raise Rejected(REJECT_NOT_ACCEPTING, "the model is still loading")
+        self.batcher.check_admission(deadline)
+
     async def submit(self, item: PlanInput, deadline: float) -> tuple[PlanResult, BatchStats]:
         """Queue one request; raises ``service.batcher.Rejected`` when it cannot be served in time."""
         if self.batcher is None:

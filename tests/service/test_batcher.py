@@ -124,12 +124,15 @@ async def test_full_queue_is_rejected_at_once():
         with pytest.raises(Rejected) as rejected:
             await batcher.submit(4, far())
         assert rejected.value.code == REJECT_QUEUE_FULL
+        with pytest.raises(Rejected) as checked:
+            batcher.check_admission(far())  # the same answer, before any work on the request
+        assert checked.value.code == REJECT_QUEUE_FULL
         fn.release.set()
         results = await asyncio.gather(first, *queued)
     finally:
         fn.release.set()
         batcher.stop()
-    assert len(results) == 3 and observer.rejected == [REJECT_QUEUE_FULL]
+    assert len(results) == 3 and observer.rejected == [REJECT_QUEUE_FULL, REJECT_QUEUE_FULL]
 
 
 @pytest.mark.asyncio
