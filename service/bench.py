@@ -45,6 +45,8 @@ class BenchOptions:
     budget_ms: float = 53.0
     search_level_s: float = 6.0
     level_s: float = 20.0
+    min_search_requests: int = 60  # a level lasts at least this many arrivals (p99 needs samples)
+    min_level_requests: int = 300
     search_steps: int = 10
     overhead_requests: int = 60
     k: int = 5
@@ -132,7 +134,8 @@ def find_capacity(
     failed: float | None = None
     rate = start_rps
     for step in range(options.search_steps):
-        result = asyncio.run(run_level(url, request, rate, options.search_level_s, seed=options.seed + step))
+        duration = max(options.search_level_s, options.min_search_requests / rate)
+        result = asyncio.run(run_level(url, request, rate, duration, seed=options.seed + step))
         summary = result.summary()
         ok = result.slo_percentile_ms(99) <= options.budget_ms
         summary["meets_slo"] = ok
@@ -142,6 +145,8 @@ def find_capacity(
             passed = rate
         else:
             failed = rate
+        if not ok and (summary["ok_ms"]["p50"] or 0.0) > options.budget_ms:
+            break  # even the median request misses: the model alone is slower than the budget here
         if failed is None:
             rate *= 1.35
         elif passed is None:
@@ -186,7 +191,8 @@ def bench_server(base: str, label: str, options: BenchOptions) -> dict[str, Any]
     }
     if capacity > 0:
         before = _metric_sum_count(base, "plan_batch_size")
-        half = asyncio.run(run_level(f"{base}/plan", request, capacity / 2, options.level_s, seed=101))
+        half_s = max(options.level_s, options.min_level_requests / (capacity / 2))
+        half = asyncio.run(run_level(f"{base}/plan", request, capacity / 2, half_s, seed=101))
         after = _metric_sum_count(base, "plan_batch_size")
         result["half_capacity"] = half.summary()
         batches = after[1] - before[1]
@@ -194,7 +200,8 @@ def bench_server(base: str, label: str, options: BenchOptions) -> dict[str, Any]
             round((after[0] - before[0]) / batches, 2) if batches else None
         )
         print(_level_line("half", result["half_capacity"]), flush=True)
-        double = asyncio.run(run_level(f"{base}/plan", request, capacity * 2, options.level_s / 2, seed=202))
+        double_s = max(options.level_s / 2, options.min_level_requests / (capacity * 2))
+        double = asyncio.run(run_level(f"{base}/plan", request, capacity * 2, double_s, seed=202))
         result["double_capacity"] = double.summary()
         print(_level_line("2x", result["double_capacity"]), flush=True)
     return result
@@ -215,7 +222,7 @@ def run(
         report["runs"].append(bench_server(url.rstrip("/"), "given server", options))
         return report
     for mode in modes:
-        env = dict(server_env)
+        env = {"WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms), **server_env}
         if mode == "off":
             env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
         log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")

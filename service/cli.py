@@ -22,7 +22,9 @@ def register(cli) -> None:
     )
     bench.add_argument("--url", default=None, help="bench this running server instead of starting servers")
     bench.add_argument("--modes", default="on,off", help="with no --url: batching modes to start, in order")
-    bench.add_argument("--budget-ms", type=float, default=53.0)
+    bench.add_argument(
+        "--budget-ms", type=float, default=53.0, help="the p99 target; started servers get it as their budget"
+    )
     bench.add_argument("--level-seconds", type=float, default=20.0, help="duration of the half-capacity run")
     bench.add_argument(
         "--search-seconds", type=float, default=6.0, help="duration of each capacity-search level"

@@ -176,7 +176,7 @@ class LevelResult:
 
         return {
             "offered_rps": round(self.offered_rps, 2),
-            "achieved_ok_rps": round(len(ok) / span, 2) if span else 0.0,
+            "achieved_ok_rps": round(len(ok) / max(span, self.duration_s), 2),
             "requests": len(self.samples),
             "outcomes": self.statuses(),
             "ok_fraction": round(len(ok) / len(self.samples), 4) if self.samples else 0.0,
