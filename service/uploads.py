@@ -106,6 +106,8 @@ def decode_image(
             if min_size is not None and image.format == "JPEG":
                 image.draft("RGB", (min_size[1], min_size[0]))
             image.load()
+            if image.mode != "RGB":  # grayscale, palette, RGBA, CMYK, 16-bit ...
+                image = image.convert("RGB")
     except ApiError:
         raise
     except (
@@ -117,8 +119,6 @@ def decode_image(
         Image.DecompressionBombWarning,
     ) as error:
         raise invalid_input(field, f"image could not be decoded ({error})") from error
-    if image.mode != "RGB":
-        image = image.convert("RGB")
     return np.asarray(image)
 
 
