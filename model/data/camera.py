@@ -2,10 +2,11 @@
 
 The ground is drawn by inverse perspective: every pixel below the horizon is a ray that meets the
 ground plane at a known point, which is looked up (``cv2.remap``) in a bird's-eye raster of the
-scene (grass, asphalt with a fixed noise texture, lane markings). Above the horizon is a sky
-gradient; the ground fades into haze with distance. Vehicles and static objects are shaded 3D
-boxes (windows on vehicles, a shadow underneath), clipped at the near plane and painted far to
-near. Small frames are rendered at 2x and area-downsampled, so thin markings survive.
+scene (grass, asphalt, lane markings, a world-fixed noise texture that shows motion). Above the
+horizon is a sky gradient; the ground fades into haze with distance. Vehicles and static objects
+are shaded 3D boxes (windows on vehicles, a shadow underneath), clipped at the near plane and
+painted far to near. Frames up to 256 px wide are rendered at 2x and area-downsampled, so thin
+markings survive.
 
 Camera frame: x right, y down, z forward; mounted ``mount_forward_m`` ahead of the rear axle at
 height ``mount_height_m``, level, principal point at ``horizon_fraction`` of the image height.
@@ -114,6 +115,23 @@ def _noise_tile() -> np.ndarray:
     return np.clip(tile, -12, 12)
 
 
+@lru_cache(maxsize=1)
+def _grass(rows: int, cols: int) -> np.ndarray:
+    """An all-grass raster to copy (numpy's broadcast fill of RGB is slow)."""
+    return np.ascontiguousarray(np.broadcast_to(GRASS, (rows, cols, 3)))
+
+
+@lru_cache(maxsize=1)
+def _raster_noise(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """The world-fixed texture over the raster, split into its positive and negative parts (uint8 x3)."""
+    tile = _noise_tile()
+    reps = (rows // NOISE_TILE_PX + 1, cols // NOISE_TILE_PX + 1)
+    noise = np.tile(tile, reps)[:rows, :cols]
+    brighter = np.repeat(np.clip(noise, 0, None).round().astype(np.uint8)[..., None], 3, axis=-1)
+    darker = np.repeat(np.clip(-noise, 0, None).round().astype(np.uint8)[..., None], 3, axis=-1)
+    return brighter, darker
+
+
 def _dash(points: np.ndarray, on_m: float = 3.0, off_m: float = 6.0) -> list[np.ndarray]:
     steps = np.hypot(*np.diff(points, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(steps)])
@@ -128,8 +146,7 @@ def render_bev_raster(road_map: RoadMap) -> np.ndarray:
     cols = int((BEV_X_RANGE_M[1] - BEV_X_RANGE_M[0]) / BEV_RESOLUTION_M)
     shift = 3
     scale = float(1 << shift)
-    image = np.empty((rows, cols, 3), dtype=np.uint8)
-    image[:] = GRASS
+    image = _grass(rows, cols).copy()
     polygons = [np.round(_to_pixels(p) * scale).astype(np.int32) for p in road_map.drivable_polygons]
     cv2.fillPoly(image, polygons, ASPHALT.tolist(), lineType=cv2.LINE_8, shift=shift)
     thickness = max(1, int(round(0.18 / BEV_RESOLUTION_M)))
@@ -138,6 +155,9 @@ def render_bev_raster(road_map: RoadMap) -> np.ndarray:
         pieces = _dash(marking.points) if marking.dashed else [marking.points]
         lines = [np.round(_to_pixels(p) * scale).astype(np.int32) for p in pieces]
         cv2.polylines(image, lines, False, color, thickness, lineType=cv2.LINE_AA, shift=shift)
+    brighter, darker = _raster_noise(rows, cols)
+    cv2.add(image, brighter, dst=image)  # saturating uint8 arithmetic
+    cv2.subtract(image, darker, dst=image)
     return image
 
 
@@ -257,7 +277,7 @@ def _draw_boxes(
     if len(visible) == 0:
         return
     centers, headings = centers[visible], agents.poses[visible, step, 2] - pose[2]
-    sizes, colors = agents.sizes[visible], agents.colors[visible].astype(np.float64)
+    sizes, colors_rgb = agents.sizes[visible], agents.colors[visible].astype(np.float64)
     base = box_corners(centers, headings, sizes[:, 0], sizes[:, 1])  # (A, 4, 2)
     ground = np.zeros(base.shape[:-1] + (1,))
     top = np.broadcast_to(sizes[:, 2, None, None], ground.shape)
@@ -275,22 +295,36 @@ def _draw_boxes(
             [box_corners(centers, headings, sizes[:, 0] + 0.6, sizes[:, 1] + 0.5), ground + 0.01], -1
         )
     )
-    order = np.argsort(-distance[visible])
-    for a in order:  # shadows first: they lie on the ground
-        if shadows[a, :, 2].max() > _NEAR_M:
-            _fill(image, camera, shadows[a], _SHADOW)
     glass = _bands(quads[:, :4], 0.55, 0.9)
     stripe = _bands(quads[:, :4], 0.35, 0.65)
     agent_idx, face_idx = np.nonzero(facing)
     depth = face_centers[agent_idx, face_idx, 2]
-    for k in np.argsort(-depth):
-        a, f = agent_idx[k], face_idx[k]
-        _fill(image, camera, quads[a, f], tuple((colors[a] * _FACE_SHADE[f]).tolist()))
+    order = np.argsort(-depth)
+    agent_idx, face_idx = agent_idx[order], face_idx[order]
+    is_vehicle = np.array([agents.kinds[i] == "vehicle" for i in visible])
+    # Everything to paint, far to near: shadows first (they lie on the ground), then each face
+    # followed by its window (vehicles) or reflective stripe (static objects).
+    polygons = [shadows[a] for a in np.argsort(-distance[visible])]
+    colors = [_SHADOW] * len(polygons)
+    for a, f in zip(agent_idx, face_idx, strict=True):
+        polygons.append(quads[a, f])
+        colors.append(tuple((colors_rgb[a] * _FACE_SHADE[f]).tolist()))
         if f < 4:
-            if agents.kinds[visible[a]] == "vehicle":
-                _fill(image, camera, glass[a, f], _GLASS)
-            else:
-                _fill(image, camera, stripe[a, f], _STRIPE)
+            polygons.append(glass[a, f] if is_vehicle[a] else stripe[a, f])
+            colors.append(_GLASS if is_vehicle[a] else _STRIPE)
+    if not polygons:
+        return
+    stacked = np.stack(polygons)  # (P, 4, 3), camera frame
+    needs_clip = stacked[..., 2].min(-1) < _NEAR_M
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = camera.project_camera(stacked)
+    limit = 8.0 * (camera.width + camera.height)
+    fixed = np.round(np.clip(pixels, -limit, limit) * 16).astype(np.int32)
+    for k, color in enumerate(colors):
+        if needs_clip[k]:
+            _fill(image, camera, stacked[k], color)
+        else:
+            cv2.fillPoly(image, [fixed[k]], color, lineType=cv2.LINE_AA, shift=4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,9 +347,7 @@ def render_view(
     ground = cv2.remap(
         raster, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS.tolist()
     )
-    noise = cv2.remap(_noise_tile(), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     image = ground.astype(np.float32)
-    image += noise[..., None]
     image -= sky
     image *= 1.0 - fog
     image += sky

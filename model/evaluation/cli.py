@@ -30,6 +30,19 @@ def register(cli) -> None:
     parser.add_argument("--cache-dir", default="var/cache", help="where fitted anchors are cached")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
 
+    bench = cli.add_command(
+        "data",
+        "time the procedural benchmark: generating samples, rendering their 13 frames, PDM-scoring anchors",
+        _bench_data,
+        group="bench",
+    )
+    bench.add_argument("--samples", type=_positive, default=200, help="samples to time (default 200)")
+    bench.add_argument("--split", choices=("train", "val", "test"), default="train")
+    bench.add_argument("--height", type=_positive, default=64)
+    bench.add_argument("--width", type=_positive, default=128)
+    bench.add_argument("--num-anchors", type=_positive, default=256, help="trajectories scored per sample")
+    bench.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+
 
 def _positive(text: str) -> int:
     value = int(text)
@@ -82,4 +95,73 @@ def _baselines(args: argparse.Namespace) -> int:
     print(f"generate {len(samples)} {args.split} samples: {generate_s:.1f} s")
     for r in reports:
         print(f"{r.name:<20} plan {r.plan_seconds:7.2f} s   score {r.score_seconds:7.2f} s")
+    return 0
+
+
+def _arc_plans(count: int):
+    """(count, 8, 3) constant-speed, constant-curvature plans (0-15 m/s, |kappa| <= 0.05 / m)."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    arc = rng.uniform(0.0, 15.0, (count, 1)) * 0.5 * np.arange(1, 9)
+    kappa = rng.choice([-1.0, 1.0], (count, 1)) * rng.uniform(1e-4, 0.05, (count, 1))
+    heading = kappa * arc
+    return np.stack([np.sin(heading) / kappa, (1.0 - np.cos(heading)) / kappa, heading], -1)
+
+
+def _bench_data(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from model.data.generate import make_sample
+    from model.evaluation.pdm import PDMScorer
+
+    plans = _arc_plans(args.num_anchors)
+    scorer = PDMScorer()
+    timings = {"generate": [], "render_13_frames": [], "score_one": [], "score_batch": []}
+    for index in range(args.samples):
+        t0 = time.perf_counter()
+        sample = make_sample(args.split, index)
+        t1 = time.perf_counter()
+        sample.history_frames(args.height, args.width)
+        sample.future_frames(args.height, args.width)
+        t2 = time.perf_counter()
+        context = sample.scorer_context()
+        scorer.score(sample.expert_trajectory, context)
+        t3 = time.perf_counter()
+        scorer.score(plans, context)
+        t4 = time.perf_counter()
+        for key, value in zip(timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+            timings[key].append(value)
+    summary = {
+        key: {
+            "mean_ms": 1e3 * float(np.mean(v)),
+            "p90_ms": 1e3 * float(np.percentile(v, 90)),
+            "total_s": float(np.sum(v)),
+        }
+        for key, v in timings.items()
+    }
+    if args.json:
+        json.dump(
+            {
+                "samples": args.samples,
+                "split": args.split,
+                "size": [args.height, args.width],
+                "num_anchors": args.num_anchors,
+                "timings": summary,
+            },
+            sys.stdout,
+            indent=2,
+        )
+        sys.stdout.write("\n")
+        return 0
+    print(
+        f"Procedural benchmark timing: {args.samples} {args.split} samples, frames "
+        f"{args.height}x{args.width}, {args.num_anchors} trajectories scored per sample (one process)"
+    )
+    print(f"{'stage':<18}{'mean ms':>10}{'p90 ms':>10}{'total s':>10}")
+    labels = {"score_batch": f"score_{args.num_anchors}"}
+    for key, row in summary.items():
+        print(
+            f"{labels.get(key, key):<18}{row['mean_ms']:>10.1f}{row['p90_ms']:>10.1f}{row['total_s']:>10.1f}"
+        )
     return 0

@@ -131,3 +131,27 @@ def test_eval_baselines_cli_json(tmp_path, capsys):
     assert (
         main(["eval", "baselines", "--samples", "2", "--vocabulary-samples", "4", "--num-anchors", "8"]) == 2
     )
+
+
+def test_bench_data_cli_json(capsys):
+    assert (
+        main(
+            [
+                "bench",
+                "data",
+                "--samples",
+                "2",
+                "--num-anchors",
+                "16",
+                "--height",
+                "16",
+                "--width",
+                "32",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["timings"]) == {"generate", "render_13_frames", "score_one", "score_batch"}
+    assert all(row["mean_ms"] > 0 for row in out["timings"].values())
