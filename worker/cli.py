@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import time
 
 
 def register(cli) -> None:
@@ -29,6 +30,9 @@ def register(cli) -> None:
     worker.add_argument("--poll-interval-s", type=float, default=0.25, help="wait between empty claims")
     worker.add_argument(
         "--drain-timeout-s", type=float, help="on SIGTERM finish the batch only if it can end within this"
+    )
+    worker.add_argument(
+        "--exit-with-parent", action="store_true", help="stop as on SIGTERM when the parent process dies"
     )
 
     bench = cli.add_command(
@@ -128,12 +132,32 @@ def _worker(args: argparse.Namespace) -> int:
     )
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: worker.request_stop())
+    if args.exit_with_parent:
+        _stop_when_orphaned(worker)
     logging.getLogger(__name__).info("worker %s ready", worker.worker_id)
     try:
         worker.run()
     finally:
         queue.close()
     return 0
+
+
+def _stop_when_orphaned(worker) -> None:
+    """Stop ``worker`` once its parent is gone (a service killed with SIGKILL cannot stop its child)."""
+    import os
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not worker.stopping:
+            if os.getppid() != parent:
+                logging.getLogger(__name__).warning("parent process %d is gone; stopping", parent)
+                worker.request_stop()
+                return
+            time.sleep(1.0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -19,10 +19,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import signal
 import subprocess
 import sys
+import time
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
@@ -32,6 +34,7 @@ from worker.queue import JobQueue, QueueStats, QueueUnavailableError, open_queue
 log = logging.getLogger(__name__)
 
 HEALTH_INTERVAL_S = 1.0
+PURGE_INTERVAL_S = 60.0
 RESTART_BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0)
 
 
@@ -131,10 +134,24 @@ class SimulationJobs:
         self.metrics.oldest_queued.set(stats.oldest_queued_age_s or 0.0)
         return stats
 
+    async def _purge(self) -> None:
+        """Delete videos past retention, also when no worker runs here (workers purge too)."""
+        assert self.queue is not None
+        try:
+            purged = await asyncio.to_thread(self.queue.purge_expired)
+        except QueueUnavailableError:
+            return
+        if purged:
+            log.info("expired %d simulation videos past retention", purged)
+
     async def _monitor(self) -> None:
         restarts = 0
+        last_purge = -math.inf
         while True:
             stats = await self._check_queue()
+            if stats is not None and time.monotonic() - last_purge >= PURGE_INTERVAL_S:
+                last_purge = time.monotonic()
+                await self._purge()
             if self.settings.simulation_worker == "process" and not self._stopping:
                 if self._worker is None and stats is not None and (stats.queued or stats.running):
                     self._spawn_worker()
@@ -168,6 +185,7 @@ class SimulationJobs:
             "--drain-timeout-s", str(settings.simulation_drain_timeout_s),
             "--preset", settings.preset,
             "--seed", str(settings.seed),
+            "--exit-with-parent",
         ]  # fmt: skip
         if settings.queue_url:
             command += ["--queue-url", settings.queue_url]
