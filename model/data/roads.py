@@ -83,6 +83,13 @@ class RoadMap:
             route=move(self.route),
         )
 
+    def __getstate__(self) -> dict:
+        """Pickle without the cached shapely geometries (half the size; rebuilt on demand)."""
+        return {k: v for k, v in self.__dict__.items() if k not in _CACHED_GEOMETRIES}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
     @property
     def route_lane_ids(self) -> tuple[str, ...]:
         return tuple(lane.lane_id for lane in self.lanes if lane.on_route)
@@ -120,6 +127,8 @@ class RoadMap:
     def route_line(self) -> LineString:
         return LineString(self.route)
 
+
+_CACHED_GEOMETRIES = ("drivable_area", "lane_polygons", "route_area", "intersection_area", "route_line")
 
 # ---------------------------------------------------------------------------------------------
 # Roads

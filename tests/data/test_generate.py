@@ -1,12 +1,14 @@
 """Procedural samples: determinism, splits, the driving-command rule, the expert, sample shapes."""
 
+import pickle
+
 import numpy as np
 import pytest
 
 from model.data.generate import ProceduralDataset, driving_command, make_sample, split_seed
 from model.data.sample import trajectory_frame_poses
 from model.evaluation.pdm import PDMScorer
-from model.types import InvalidInputError, validate_trajectory
+from model.types import EgoStatus, InvalidInputError, validate_trajectory
 
 
 def test_same_index_gives_the_same_sample():
@@ -101,3 +103,18 @@ def test_planner_view_has_history_only():
     assert agent_input.camera_frames(16, 32).shape == (4, 16, 32, 3)
     with pytest.raises(ValueError, match="history"):
         agent_input.camera.frames((0.5,), None, 16, 32)
+
+
+def test_samples_pickle_and_score_the_same_after():
+    sample = make_sample("test", 2)
+    before = PDMScorer().score(sample.expert_trajectory, sample.scorer_context()).row(0)
+    restored = pickle.loads(pickle.dumps(sample))
+    assert "lane_polygons" not in restored.road_map.__dict__  # cached geometries are not pickled
+    assert PDMScorer().score(restored.expert_trajectory, restored.scorer_context()).row(0) == before
+    np.testing.assert_array_equal(restored.history_frames(16, 32), sample.history_frames(16, 32))
+
+
+def test_unknown_command_is_rejected_naming_the_field():
+    with pytest.raises(InvalidInputError) as error:
+        EgoStatus(velocity=(1.0, 0.0), acceleration=(0.0, 0.0), driving_command="u-turn")
+    assert error.value.field == "driving_command"
