@@ -160,12 +160,13 @@ def find_capacity(
 
 def _level_line(label: str, s: dict[str, Any]) -> str:
     ok = s["ok_ms"]
-    rej = s["rejected_503_ms"]
+    rej = s["rejected_at_admission_ms"]
     return (
         f"  {label:<8} offered {s['offered_rps']:7.2f}/s  ok {s['achieved_ok_rps']:7.2f}/s  "
         f"ok% {100 * s['ok_fraction']:6.2f}  p50 {ok['p50']!s:>7}  p90 {ok['p90']!s:>7}  "
         f"p99 {ok['p99']!s:>7}  "
-        f"max {ok['max']!s:>7}  slo-p99 {s['slo_p99_ms']!s:>7}  503-p99 {rej['p99']!s:>6}  {s['outcomes']}"
+        f"max {ok['max']!s:>7}  slo-p99 {s['slo_p99_ms']!s:>7}  503-at-once p99 {rej['p99']!s:>6}  "
+        f"{s['outcomes']} {s['rejected_503_codes']}"
     )
 
 
@@ -249,7 +250,7 @@ def _machine() -> dict[str, Any]:
 def _print_summary(report: dict[str, Any]) -> None:
     print("\n== summary", flush=True)
     header = f"{'config':<14}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
-    header += f"{'2x: 503 p99':>13}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
+    header += f"{'2x: 503 p99*':>13}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
     print(header)
     for run_ in report["runs"]:
         half = run_.get("half_capacity", {})
@@ -264,10 +265,11 @@ def _print_summary(report: dict[str, Any]) -> None:
         print(
             f"{run_['label']:<14}{run_['capacity_rps']:>11}{g(half, 'ok_ms', 'p50'):>11}"
             f"{g(half, 'ok_ms', 'p90'):>8}{g(half, 'ok_ms', 'p99'):>8}{g(half, 'ok_ms', 'max'):>8}"
-            f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_503_ms', 'p99'):>13}"
+            f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_at_admission_ms', 'p99'):>13}"
             f"{g(double, 'ok_ms', 'p99'):>10}"
             f"{g(double, 'ok_fraction'):>8}"
             f"{overhead!s:>17}"
         )
+    print("* 503 answered at admission (queue_full, deadline_unmeetable), before any work")
     if "capacity_ratio_on_vs_off" in report:
         print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")

@@ -77,6 +77,17 @@ def http_request(url: str, body: bytes, content_type: str, headers: dict[str, st
     return ("\r\n".join(lines) + "\r\n\r\n").encode() + body
 
 
+# 503 codes answered before any work (service.batcher): the "refused at once" answers.
+ADMISSION_CODES = frozenset({"queue_full", "deadline_unmeetable"})
+
+
+def _error_code(body: bytes) -> str:
+    try:
+        return str(json.loads(body)["error"]["code"])
+    except (ValueError, KeyError, TypeError):
+        return "unknown"
+
+
 @dataclass
 class Sample:
     scheduled: float  # intended send time (loop clock)
@@ -100,36 +111,47 @@ class ConnectionPool:
         self._slots = asyncio.Semaphore(limit)
 
     async def send(self, request: bytes, keep_body: bool) -> tuple[int, bytes]:
+        """One request/response exchange; a keep-alive connection the server closed is retried once."""
         async with self._slots:
-            if self.idle:
-                reader, writer = self.idle.pop()
-            else:
-                reader, writer = await asyncio.open_connection(self.host, self.port)
-                self.open += 1
+            reused = bool(self.idle)
             try:
-                writer.write(request)
-                head = await reader.readuntil(b"\r\n\r\n")
-                status = int(head.split(b" ", 2)[1])
-                length = 0
-                close = False
-                for line in head.split(b"\r\n")[1:]:
-                    name, _, value = line.partition(b":")
-                    name = name.strip().lower()
-                    if name == b"content-length":
-                        length = int(value)
-                    elif name == b"connection" and value.strip().lower() == b"close":
-                        close = True
-                body = await reader.readexactly(length) if length else b""
-            except (OSError, asyncio.IncompleteReadError, ValueError):
-                writer.close()
-                self.open -= 1
-                raise
-            if close:
-                writer.close()
-                self.open -= 1
-            else:
-                self.idle.append((reader, writer))
-            return status, body if keep_body else b""
+                return await self._exchange(request, keep_body)
+            except (ConnectionError, asyncio.IncompleteReadError) as error:
+                partial = getattr(error, "partial", b"")
+                if not reused or partial:
+                    raise
+            return await self._exchange(request, keep_body)  # the server had timed out an idle connection
+
+    async def _exchange(self, request: bytes, keep_body: bool) -> tuple[int, bytes]:
+        if self.idle:
+            reader, writer = self.idle.pop()
+        else:
+            reader, writer = await asyncio.open_connection(self.host, self.port)
+            self.open += 1
+        try:
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head.split(b" ", 2)[1])
+            length = 0
+            close = False
+            for line in head.split(b"\r\n")[1:]:
+                name, _, value = line.partition(b":")
+                name = name.strip().lower()
+                if name == b"content-length":
+                    length = int(value)
+                elif name == b"connection" and value.strip().lower() == b"close":
+                    close = True
+            body = await reader.readexactly(length) if length else b""
+        except (OSError, asyncio.IncompleteReadError, ValueError):
+            writer.close()
+            self.open -= 1
+            raise
+        if close:
+            writer.close()
+            self.open -= 1
+        else:
+            self.idle.append((reader, writer))
+        return status, body if keep_body or status != 200 else b""
 
     async def close(self) -> None:
         for _, writer in self.idle:
@@ -165,9 +187,24 @@ class LevelResult:
         values = np.array([1000 * s.latency_s if s.status == 200 else np.inf for s in self.samples])
         return float(np.percentile(values, q, method="higher")) if len(values) else float("nan")
 
+    def rejection_codes(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for sample in self.samples:
+            if sample.status == 503:
+                code = _error_code(sample.body)
+                counts[code] = counts.get(code, 0) + 1
+        return dict(sorted(counts.items()))
+
     def summary(self) -> dict[str, object]:
         ok = self.latencies_ms(200)
         rejected = self.latencies_ms(503)
+        at_admission = np.array(
+            [
+                1000 * s.latency_s
+                for s in self.samples
+                if s.status == 503 and _error_code(s.body) in ADMISSION_CODES
+            ]
+        )
         finished = [s.finished for s in self.samples]
         span = (max(finished) - min(s.scheduled for s in self.samples)) if self.samples else 0.0
 
@@ -185,6 +222,12 @@ class LevelResult:
                 "p50": pct(rejected, 50),
                 "p99": pct(rejected, 99),
                 "max": pct(rejected, 100),
+            },
+            "rejected_503_codes": self.rejection_codes(),
+            "rejected_at_admission_ms": {
+                "p50": pct(at_admission, 50),
+                "p99": pct(at_admission, 99),
+                "max": pct(at_admission, 100),
             },
             "slo_p99_ms": round(self.slo_percentile_ms(99), 2) if self.samples else None,
         }
