@@ -307,6 +307,14 @@ class PDMScorer:
         )
         a_speed = np.hypot(a_vel[..., 0], a_vel[..., 1])
         a_static = np.array([kind == "static" for kind in agents.kinds], dtype=bool)
+        if agents.valid is None:
+            a_valid = np.ones(a_poses.shape[:2], dtype=bool)
+        else:
+            a_valid = agents.valid[:, T0_INDEX : T0_INDEX + horizon]
+            if a_valid.shape[1] < horizon:
+                a_valid = np.concatenate(
+                    [a_valid, np.repeat(a_valid[:, -1:], horizon - a_valid.shape[1], 1)], 1
+                )
         a_radius = np.hypot(agents.sizes[:, 0], agents.sizes[:, 1]) / 2
         ego_radius = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2
         n_agents = len(agents)
@@ -318,6 +326,7 @@ class PDMScorer:
                 return empty, empty, empty
             d = ego_centers[:, :, None, :] - a_poses[:, agent_time, :2].transpose(1, 0, 2)[None]
             near = np.hypot(d[..., 0], d[..., 1]) <= ego_radius + a_radius[None, None, :] + 1e-6
+            near &= a_valid[:, agent_time].T[None]
             p, t, a = np.nonzero(near)
             hit = convex_overlap(ego_corners[p, t], a_corners[a, agent_time[t]])
             return p[hit], t[hit], a[hit]

@@ -168,3 +168,38 @@ def test_bad_batch_shape_is_rejected():
     with pytest.raises(InvalidInputError) as error:
         PDMScorer().score(np.zeros((2, 8, 2)), context())
     assert error.value.field == "trajectories[0]"
+
+
+def test_lateral_collision_is_at_fault_only_while_straddling_lanes():
+    # A car in lane 1 (y = 3.5) alongside, 0.75 m behind the ego's rear axle, both at 10 m/s.
+    def alongside(y_of_t):
+        car = moving_agent((-0.75, 3.5), (10.0, 0.0))
+        t = -1.5 + 0.1 * np.arange(car.poses.shape[1])
+        car.poses[0, :, 1] = y_of_t(t)
+        return car
+
+    # The ego changes lanes (y = 3.5 (t / 4)^2): its left side meets the car at t = 2.5 s while its
+    # corners are in both lanes -> active lateral collision in multiple lanes: at fault.
+    lane_change = constant_speed_plan(10.0, lateral=3.5)
+    assert score(lane_change, context(alongside(lambda t: np.full_like(t, 3.5))))["nc"] == 0.0
+    # The car swerves into the ego, which stays inside its lane: lateral, not at fault (NC 1). TTC is
+    # 0 as in NAVSIM: the car at t + 0.9 s (9 m further) is compared with the ego's rear axle at t,
+    # so it lies 14 degrees off the heading: "ahead".
+    swerve = alongside(lambda t: np.clip(3.5 - 1.0 * t, 1.5, 3.5))
+    row = score(constant_speed_plan(10.0), context(swerve))
+    assert row["nc"] == 1.0 and row["ttc"] == 0.0
+
+
+def test_tracks_are_ignored_where_they_are_not_observed():
+    parked = constant_agent((25.0, 0.0))
+    assert score(constant_speed_plan(10.0), context(parked))["nc"] == 0.0
+    unseen = AgentTracks(
+        parked.ids,
+        parked.kinds,
+        parked.poses,
+        parked.velocities,
+        parked.sizes,
+        parked.colors,
+        valid=np.zeros(parked.poses.shape[:2], dtype=bool),
+    )
+    assert score(constant_speed_plan(10.0), context(unseen))["nc"] == 1.0
