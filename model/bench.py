@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         if device.type == "cuda"
         else platform.processor() or "cpu",
         "threads": torch.get_num_threads(),
-        "bf16": model.autocast_bf16,
+        "bf16": {"vae": model.vae_bf16, "networks": model.network_bf16},
         "compiled": bool(args.compile),
         "batch": args.batch,
         "k": args.k,
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(
         f"WorldDrive plan latency: preset={report['preset']} device={report['device']} batch={args.batch} "
-        f"k={args.k} bf16={report['bf16']} compiled={report['compiled']} "
+        f"k={args.k} bf16(vae,networks)={model.vae_bf16},{model.network_bf16} compiled={report['compiled']} "
         f"threads={report['threads']} runs={args.runs}"
     )
     print(f"{'stage':<10} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")

@@ -79,7 +79,7 @@ def load_checkpoint(
     path: str | Path, expected_preset: str | None = None, device: str | torch.device = "cpu"
 ) -> WorldDrive:
     """Build the model a checkpoint describes and load its weights, strictly."""
-    from model.worlddrive import WorldDrive
+    from model.worlddrive import WorldDrive, default_precision
 
     root = Path(path)
     config = read_config(root)
@@ -119,5 +119,6 @@ def load_checkpoint(
     model.planner.train(False)  # drop cached queries
     model.vae.clear_padding_cache()
     model.to(device)
-    model.set_autocast(torch.device(device).type == "cuda" or config.preset == "cpu")
+    vae_bf16, network_bf16 = default_precision(config.preset, torch.device(device))
+    model.set_autocast(vae_bf16, network_bf16)
     return model

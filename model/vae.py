@@ -62,10 +62,14 @@ def _map_cache(cache: Any, fn: Callable[[torch.Tensor], torch.Tensor]) -> Any:
 class CogVideoXVAE(nn.Module):
     """History/future encoding and decoding around a diffusers CogVideoX VAE."""
 
-    def __init__(self, vae: AutoencoderKLCogVideoX, autocast_bf16: bool = False) -> None:
+    def __init__(
+        self, vae: AutoencoderKLCogVideoX, autocast_bf16: bool = False, decode_bf16: bool = False
+    ) -> None:
         super().__init__()
         self.vae = vae
-        self.autocast_bf16 = autocast_bf16  # runtime knob, not architecture
+        # Runtime knobs, not architecture: bf16 autocast for encoding and for decoding.
+        self.autocast_bf16 = autocast_bf16
+        self.decode_bf16 = decode_bf16
         self._padding_cache: dict[tuple, tuple[torch.Tensor, dict]] = {}
 
     @property
@@ -80,8 +84,9 @@ class CogVideoXVAE(nn.Module):
         """Forget the cached zero-chunk encoding (call after changing the VAE weights in eval mode)."""
         self._padding_cache.clear()
 
-    def _autocast(self, device: torch.device) -> AbstractContextManager:
-        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.autocast_bf16)
+    def _autocast(self, device: torch.device, enabled: bool | None = None) -> AbstractContextManager:
+        enabled = self.autocast_bf16 if enabled is None else enabled
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
 
     def _to_latents(
         self, moments: torch.Tensor, sample: bool, generator: torch.Generator | None
@@ -152,7 +157,7 @@ class CogVideoXVAE(nn.Module):
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         """latents (B, F, 16, h, w) scaled -> frames (B, T, 3, 8h, 8w) in [-1, 1] (3 latents -> 9 frames)."""
         z = (latents.float() / self.scaling_factor).transpose(1, 2)
-        with self._autocast(latents.device):
+        with self._autocast(latents.device, self.decode_bf16):
             video = self.vae.decode(z).sample
         return video.float().clamp(-1.0, 1.0).transpose(1, 2)
 

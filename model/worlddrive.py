@@ -44,6 +44,16 @@ from model.world_model import (
 MAX_TOP_K = 16
 
 
+def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
+    """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the VAE's
+    convolutions gain from bf16 autocast (AMX); the ``cpu`` preset's narrow (d = 128) planner and
+    rewarder are about 5x faster in fp32 than under autocast (weight casts and small-GEMM paths
+    dominate), while the paper widths favour bf16."""
+    if device.type == "cuda":
+        return True, True
+    return True, preset != "cpu"
+
+
 @dataclass
 class PlanOutput:
     """``WorldDrive.plan`` results, all on CPU. B rows, k candidates in planner-score order."""
@@ -95,7 +105,8 @@ class WorldDrive(nn.Module):
         )
         # 4. Rewarder.
         self.rewarder = FutureAwareRewarder(config)
-        self.autocast_bf16 = False
+        self.vae_bf16 = False  # runtime precision knobs, see set_autocast
+        self.network_bf16 = False
         self.vae.requires_grad_(False)
         self.eval()
 
@@ -108,15 +119,15 @@ class WorldDrive(nn.Module):
         cogvideox_path: str | Path | None = None,
         vocabulary: TrajectoryVocabulary | None = None,
         device: str | torch.device = "cpu",
-        autocast_bf16: bool | None = None,
+        vae_bf16: bool | None = None,
+        network_bf16: bool | None = None,
     ) -> WorldDrive:
         """A freshly initialised model of a preset (seeded; the global RNG is left untouched).
 
         ``cogvideox_path``: a local CogVideoX-2B directory in diffusers layout (vae/, transformer/,
         scheduler/) whose weights replace the random VAE and DiT (``paper`` preset only); a
         missing directory raises FileNotFoundError; nothing is ever downloaded. ``device="meta"``
-        builds shapes only. ``autocast_bf16`` defaults to True on CPU for the ``cpu`` preset and on
-        CUDA for any preset.
+        builds shapes only. Precision defaults: see :func:`default_precision`.
         """
         config = get_config(preset)
         device = torch.device(device)
@@ -139,9 +150,11 @@ class WorldDrive(nn.Module):
                 model = cls(config, vocabulary)
         if device.type != "meta":
             model.to(device)
-        if autocast_bf16 is None:
-            autocast_bf16 = device.type == "cuda" or (device.type == "cpu" and preset == "cpu")
-        model.set_autocast(autocast_bf16)
+        default_vae, default_network = default_precision(preset, device)
+        model.set_autocast(
+            vae=default_vae if vae_bf16 is None else vae_bf16,
+            networks=default_network if network_bf16 is None else network_bf16,
+        )
         return model
 
     @classmethod
@@ -159,10 +172,17 @@ class WorldDrive(nn.Module):
 
         save_checkpoint(self, path)
 
-    def set_autocast(self, enabled: bool) -> None:
-        """Run the VAE, planner, rewarder and DiT under bf16 autocast (a runtime knob, not saved)."""
-        self.autocast_bf16 = bool(enabled)
-        self.vae.autocast_bf16 = bool(enabled)
+    def set_autocast(self, vae: bool, networks: bool | None = None) -> None:
+        """bf16 autocast for the VAE, and for the networks (adapter, planner, rewarder, DiT).
+
+        Runtime knobs, never saved. ``networks`` defaults to ``vae``.
+        """
+        self.vae_bf16 = bool(vae)
+        self.network_bf16 = bool(vae if networks is None else networks)
+        self.vae.autocast_bf16 = self.vae_bf16
+        # Decoding in bf16 amplifies last-bit differences between batch sizes into visible pixel
+        # differences, so on CPU (where simulate is not latency-bound) frames decode in fp32.
+        self.vae.decode_bf16 = self.vae_bf16 and self.device.type == "cuda"
 
     def compile_plan(self) -> None:
         """``torch.compile`` the planner and rewarder in place (state dict keys are unchanged)."""
@@ -206,7 +226,7 @@ class WorldDrive(nn.Module):
         return self.config.default_simulation_steps
 
     def _autocast(self) -> AbstractContextManager:
-        if not self.autocast_bf16:
+        if not self.network_bf16:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
@@ -259,7 +279,7 @@ class WorldDrive(nn.Module):
         """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8)."""
         latents = self.vae.encode_history(frames)
         with self._autocast():
-            return self.adapter(latents)
+            return self.adapter(latents).float()
 
     @torch.inference_mode()
     def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int = 5) -> PlanOutput:
@@ -341,8 +361,11 @@ class WorldDrive(nn.Module):
         on_step: Callable[[int, int], None] | None = None,
         sampler: str = "dpm",
     ) -> torch.Tensor:
-        """History frames at world-model size and trajectories -> future latents (B, 3, 16, h, w)."""
-        adapted = self.encode_history(frames)
+        """History frames at world-model size and trajectories -> future latents (B, 3, 16, h, w).
+
+        The VAE runs row by row (bf16 kernels round differently at other batch sizes), the DiT batched.
+        """
+        adapted = torch.cat([self.encode_history(row[None]) for row in frames])
         with self._autocast():
             tokens = self.trajectory_tokens(trajectories)
             return self.world_model.generate(
@@ -381,7 +404,8 @@ class WorldDrive(nn.Module):
         latents = self.generate_latents(
             frames, trajectories.to(self.device, torch.float32), steps, seed, on_step, sampler
         )
-        video = self.vae.decode(latents)  # (B, 9, 3, H, W) in [-1, 1]
+        # (B, 9, 3, H, W) in [-1, 1]; row by row so a batched call equals single calls.
+        video = torch.cat([self.vae.decode(row[None]) for row in latents])
         pixels = ((video + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
         return pixels.permute(0, 1, 3, 4, 2).contiguous().cpu()
 

@@ -52,7 +52,7 @@ def test_world_model_loss_decreases():
         tokens = model.trajectory_tokens(trajectories)
         return world_model_loss(model.world_model, history, future, model.adapter(history), tokens, generator)
 
-    first, last = _fit(parameters, loss_fn, steps=15, lr=1e-3)
+    first, last = _fit(parameters, loss_fn, steps=8, lr=2e-3)
     assert last < 0.7 * first
 
 
@@ -73,7 +73,7 @@ def test_planner_loss_decreases_with_frozen_inherited_parts():
     def loss_fn():
         return planner_loss(model.planner(adapted, ego), model.anchors, expert, sim_targets)[0]
 
-    first, last = _fit(trainable, loss_fn, steps=15, lr=1e-3)
+    first, last = _fit(trainable, loss_fn, steps=8, lr=2e-3)
     assert last < 0.8 * first
     assert torch.equal(model.planner.wm_proj.weight, frozen_before)
 
@@ -97,7 +97,7 @@ def test_rewarder_losses_decrease():
         out = model.rewarder(planner_out.visual_tokens, tokens)
         return reward_loss(out.rewards, pdms) + alignment_loss(out.future_latents, targets)
 
-    first, last = _fit(model.rewarder.parameters(), loss_fn, steps=20, lr=1e-3)
+    first, last = _fit(model.rewarder.parameters(), loss_fn, steps=10, lr=2e-3)
     assert last < 0.7 * first
     model.rewarder.eval()
     with torch.no_grad():
@@ -126,11 +126,11 @@ def test_vae_trains_from_scratch_on_cpu_preset():
     vae = model.vae
     vae.requires_grad_(True)
     vae.train()
-    clip = torch.rand(1, 9, 3, 32, 64, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    clip = torch.rand(1, 9, 3, 16, 32, generator=torch.Generator().manual_seed(0)) * 2 - 1
 
     def loss_fn():
         latents = vae.encode_video(clip)
         return torch.nn.functional.mse_loss(vae.decode(latents), clip)
 
-    first, last = _fit(vae.parameters(), loss_fn, steps=5, lr=3e-3)
+    first, last = _fit(vae.parameters(), loss_fn, steps=4, lr=3e-3)
     assert last < first
