@@ -20,8 +20,8 @@ Follows ``navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py``
 How 8 poses become 41 states (NAVSIM tracks an interpolated plan with an LQR controller and a
 kinematic bicycle model; we have no tracker): the current pose (0, 0, 0) is prepended to the 8 poses
 at t = 0, 0.5 .. 4 s; x(t) and y(t) are cubic splines whose derivative at t = 0 is clamped to the
-ego's current velocity and whose second derivative is 0 at 4 s; the heading is a not-a-knot cubic
-spline of the (unwrapped) pose headings. Velocity and acceleration are the spline's first and second
+ego's current velocity (not-a-knot at 4 s, so constant-acceleration plans are reproduced exactly);
+the heading is a not-a-knot cubic spline of the (unwrapped) pose headings. Velocity and acceleration are the spline's first and second
 derivatives, rotated into the body frame (x longitudinal, y lateral), at t = 0, 0.1 .. 4 s. So the
 ego follows the plan exactly through its 8 poses (a tracker would lag slightly), and a plan that
 contradicts the current speed shows up as a hard acceleration, where an LQR would saturate instead.
@@ -145,7 +145,7 @@ def trajectories_to_states(
     t = np.arange(NUM_STATES) * DT_S
     start_velocity = np.broadcast_to(np.asarray(velocity, dtype=np.float64), (n, 2))
     xy = np.moveaxis(poses[..., :2], 1, 0)  # (9, N, 2)
-    spline = CubicSpline(knots_t, xy, axis=0, bc_type=((1, start_velocity), (2, np.zeros((n, 2)))))
+    spline = CubicSpline(knots_t, xy, axis=0, bc_type=((1, start_velocity), "not-a-knot"))
     position = np.moveaxis(spline(t), 0, 1)
     vel = np.moveaxis(spline(t, 1), 0, 1)
     acc = np.moveaxis(spline(t, 2), 0, 1)

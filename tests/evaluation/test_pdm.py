@@ -203,3 +203,11 @@ def test_tracks_are_ignored_where_they_are_not_observed():
         valid=np.zeros(parked.poses.shape[:2], dtype=bool),
     )
     assert score(constant_speed_plan(10.0), context(unseen))["nc"] == 1.0
+
+
+def test_constant_acceleration_plans_are_reproduced_exactly():
+    t = 0.5 * np.arange(1, 9)
+    plan = np.stack([10.0 * t - 0.75 * t**2, np.zeros(8), np.zeros(8)], -1)  # -1.5 m/s^2
+    states = trajectories_to_states(plan[None], np.array([10.0, 0.0]))
+    assert states[0, :, 5] == pytest.approx(np.full(41, -1.5), abs=1e-9)  # ax
+    assert states[0, :, 3] == pytest.approx(10.0 - 1.5 * 0.1 * np.arange(41), abs=1e-9)  # vx
