@@ -41,7 +41,6 @@ from model.data.geometry import (
     poses_to_local,
     rotation,
     to_local,
-    wrap_angle,
 )
 from model.data.roads import BuiltRoads, build_intersection, build_straight_or_curve
 from model.data.sample import POSE_TIMES_S, DrivingSample
@@ -468,15 +467,3 @@ class ProceduralDataset:
         if not 0 <= index < self.size:
             raise IndexError(index)
         return make_sample(self.split, index)
-
-
-__all__ = [
-    "DT_S",
-    "ProceduralDataset",
-    "SPLITS",
-    "driving_command",
-    "iter_split",
-    "make_sample",
-    "split_seed",
-    "wrap_angle",
-]

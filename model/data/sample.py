@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from model.data.agents import DT_S, T0_INDEX, AgentTracks, time_index
+from model.data.agents import AgentTracks, time_index
 from model.data.geometry import to_global, to_local
 from model.data.roads import RoadMap
 from model.types import (
@@ -143,16 +143,3 @@ class _HistoryOnly:
         if poses is not None or max(times_s) > 1e-9:
             raise ValueError("a planner may only see history frames (t <= 0)")
         return self._source.frames(times_s, None, height, width)
-
-
-__all__ = [
-    "AgentInput",
-    "DrivingSample",
-    "FrameSource",
-    "FUTURE_TIMES_S",
-    "HISTORY_TIMES_S",
-    "POSE_TIMES_S",
-    "T0_INDEX",
-    "DT_S",
-    "trajectory_frame_poses",
-]
