@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import tempfile
 
 import numpy as np
 from fastapi.testclient import TestClient
@@ -49,6 +50,9 @@ def settings_for_tests(**overrides: object) -> Settings:
         "max_image_pixels": 1000 * 1000,
         "warmup": True,
         "drain_timeout_s": 5.0,
+        # The /simulate component: a throwaway SQLite queue, no worker process.
+        "data_dir": tempfile.mkdtemp(prefix="worlddrive-service-test-"),
+        "simulation_worker": "off",
     }
     values.update(overrides)
     return Settings(_env_file=None, **values)
