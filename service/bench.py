@@ -223,7 +223,13 @@ def run(
         report["runs"].append(bench_server(url.rstrip("/"), "given server", options))
         return report
     for mode in modes:
-        env = {"WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms), **server_env}
+        env = {
+            "WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms),
+            # /plan alone: no simulation worker process, a throwaway job queue (override with --server-env).
+            "WORLDDRIVE_SIMULATION_WORKER": "off",
+            "WORLDDRIVE_DATA_DIR": tempfile.mkdtemp(prefix="worlddrive-bench-"),
+            **server_env,
+        }
         if mode == "off":
             env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
         log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")
