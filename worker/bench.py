@@ -37,10 +37,10 @@ def _round(queue: JobQueue, runner, spec: JobSpec, jobs: int, batch: int) -> dic
     ]
     worker = SimulationWorker(queue, runner, f"bench-b{batch}", WorkerOptions(max_batch=batch))
     reports: list[BatchReport] = []
-    began = time.perf_counter()
+    began, cpu_began = time.perf_counter(), time.process_time()
     while (report := worker.run_once()).claimed:
         reports.append(report)
-    elapsed = time.perf_counter() - began
+    elapsed, cpu = time.perf_counter() - began, time.process_time() - cpu_began
     if not all(queue.get(job_id).status is JobStatus.SUCCEEDED for job_id in ids):
         raise RuntimeError("a benchmark job did not succeed")
     # The first step also includes encoding the history frames: leave it out of the step time.
@@ -48,6 +48,7 @@ def _round(queue: JobQueue, runner, spec: JobSpec, jobs: int, batch: int) -> dic
     return {
         "seconds": elapsed,
         "jobs_per_min": 60 * jobs / elapsed,
+        "cpu_s_per_job": cpu / jobs,  # all threads of this process: steadier than wall time on a busy box
         "batches": len(reports),
         "ms_per_step": 1000 * statistics.median(steps) if steps else None,
         "ms_encode_per_job": 1000 * sum(r.encode_s for r in reports) / jobs,
@@ -85,6 +86,9 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
     def total(mode: str) -> float:
         return 60 * args.jobs * len(rounds[mode]) / sum(r["seconds"] for r in rounds[mode])
 
+    def cpu_per_job(mode: str) -> float:
+        return statistics.mean(r["cpu_s_per_job"] for r in rounds[mode])
+
     result = {
         "preset": preset,
         "device": device,
@@ -99,6 +103,11 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
         "rounds": rounds,
         "jobs_per_min": {"sequential": round(total("sequential"), 2), "batched": round(total("batched"), 2)},
         "speedup": round(total("batched") / total("sequential"), 3),
+        "cpu_s_per_job": {
+            "sequential": round(cpu_per_job("sequential"), 3),
+            "batched": round(cpu_per_job("batched"), 3),
+        },
+        "cpu_speedup": round(cpu_per_job("sequential") / cpu_per_job("batched"), 3),
     }
     print(
         f"simulate bench: preset {preset} on {device}, {height}x{width}, {steps} steps, "
@@ -115,11 +124,13 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
             print(
                 f"{mode:<11} {index:>5} {size:>5} {args.jobs:>4} {row['seconds']:>8.2f} "
                 f"{row['jobs_per_min']:>9.1f} {step:>8.1f} {step / size:>11.1f} "
-                f"{row['ms_encode_per_job']:>13.1f}"
+                f"{row['ms_encode_per_job']:>13.1f} {row['cpu_s_per_job']:>9.2f}"
             )
     print(
         f"jobs/min: sequential {result['jobs_per_min']['sequential']:.1f}, batched "
-        f"{result['jobs_per_min']['batched']:.1f} -> {result['speedup']:.2f}x"
+        f"{result['jobs_per_min']['batched']:.1f} -> {result['speedup']:.2f}x; CPU s/job: sequential "
+        f"{result['cpu_s_per_job']['sequential']:.2f}, batched {result['cpu_s_per_job']['batched']:.2f} -> "
+        f"{result['cpu_speedup']:.2f}x"
     )
     print(json.dumps(result))
     if args.json_path:
