@@ -8,8 +8,10 @@ are shaded 3D boxes (windows on vehicles, a shadow underneath), clipped at the n
 painted far to near. Frames up to 256 px wide are rendered at 2x and area-downsampled, so thin
 markings survive.
 
-Camera frame: x right, y down, z forward; mounted ``mount_forward_m`` ahead of the rear axle at
-height ``mount_height_m``, level, principal point at ``horizon_fraction`` of the image height.
+The raster covers x in [-40, 170] m and |y| <= 85 m of the sample's frame (the ego at t = 0);
+beyond it the ground is grass. Camera frame: x right, y down, z forward; mounted
+``mount_forward_m`` ahead of the rear axle at height ``mount_height_m``, level, principal point at
+``horizon_fraction`` of the image height.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 from model.data.agents import AgentTracks, time_index
 from model.data.geometry import box_corners, to_local
 from model.data.roads import RoadMap
+from model.types import InvalidInputError
 
 BEV_RESOLUTION_M = 0.2
 BEV_X_RANGE_M = (-40.0, 170.0)
@@ -335,8 +338,8 @@ def render_view(
     road_map: RoadMap, agents: AgentTracks, pose: np.ndarray, time_s: float, height: int, width: int
 ) -> np.ndarray:
     """(H, W, 3) uint8 RGB front-camera view from ego pose ``pose`` at ``time_s`` on the timeline."""
-    if height < 8 or width < 8:
-        raise ValueError(f"image size {height}x{width} is too small (at least 8x8)")
+    if not (8 <= height <= 4096 and 8 <= width <= 4096):
+        raise InvalidInputError("size", f"image size {height}x{width} must be within 8..4096 pixels per side")
     factor = 2 if width <= 256 else 1  # supersample small frames
     camera = CameraModel(height, width).scaled(factor)
     gx, gy, fog, sky = _ground_rays(camera)  # gx, gy in raster pixels

@@ -21,8 +21,9 @@ How 8 poses become 41 states (NAVSIM tracks an interpolated plan with an LQR con
 kinematic bicycle model; we have no tracker): the current pose (0, 0, 0) is prepended to the 8 poses
 at t = 0, 0.5 .. 4 s; x(t) and y(t) are cubic splines whose derivative at t = 0 is clamped to the
 ego's current velocity (not-a-knot at 4 s, so constant-acceleration plans are reproduced exactly);
-the heading is a not-a-knot cubic spline of the (unwrapped) pose headings. Velocity and acceleration are the spline's first and second
-derivatives, rotated into the body frame (x longitudinal, y lateral), at t = 0, 0.1 .. 4 s. So the
+the heading is a not-a-knot cubic spline of the (unwrapped) pose headings. Velocity and
+acceleration are the spline's first and second derivatives, rotated into the body frame
+(x longitudinal, y lateral), at t = 0, 0.1 .. 4 s. So the
 ego follows the plan exactly through its 8 poses (a tracker would lag slightly), and a plan that
 contradicts the current speed shows up as a hard acceleration, where an LQR would saturate instead.
 Other differences: agents are non-reactive log replay (as NAVSIM v1); the drivable area is our

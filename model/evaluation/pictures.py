@@ -14,6 +14,7 @@ from model.data.camera import ASPHALT, GRASS, CameraModel, render_view
 from model.data.geometry import box_corners
 from model.data.sample import DrivingSample
 from model.evaluation.pdm import EGO_LENGTH_M, EGO_WIDTH_M, REAR_AXLE_TO_CENTER_M
+from model.types import InvalidInputError, validate_trajectory
 
 EXPERT_COLOR = (40, 110, 255)
 
@@ -35,14 +36,21 @@ def to_png(image: np.ndarray) -> bytes:
 
 
 def _check_plans(trajectories, scores) -> tuple[np.ndarray, np.ndarray | None]:
+    """Validated (N, 8, 3) plans and (N,) finite scores; bad input raises InvalidInputError."""
     plans = np.zeros((0, 8, 3)) if trajectories is None else np.asarray(trajectories, dtype=np.float64)
     if plans.ndim == 2:
         plans = plans[None]
-    if plans.ndim != 3 or plans.shape[1:] != (8, 3):
-        raise ValueError(f"trajectories must be (N, 8, 3), got {list(plans.shape)}")
+    if plans.ndim != 3:
+        raise InvalidInputError("trajectories", f"expected (N, 8, 3) poses, got shape {list(plans.shape)}")
+    plans = np.stack(
+        [validate_trajectory(p, field=f"trajectories[{i}]") for i, p in enumerate(plans)] or [plans]
+    )
+    plans = plans.reshape(-1, 8, 3)
     values = None if scores is None else np.asarray(scores, dtype=np.float64).reshape(-1)
     if values is not None and len(values) != len(plans):
-        raise ValueError(f"got {len(values)} scores for {len(plans)} trajectories")
+        raise InvalidInputError("scores", f"got {len(values)} scores for {len(plans)} trajectories")
+    if values is not None and not np.all(np.isfinite(values)):
+        raise InvalidInputError("scores", "scores must be finite")
     return plans, values
 
 

@@ -5,6 +5,7 @@ import pytest
 
 from model.data.camera import SKY_TOP, CameraModel, render_view
 from model.data.scenarios import constant_agent, straight_road
+from model.types import InvalidInputError
 
 
 def test_projection_of_known_points():
@@ -56,5 +57,5 @@ def test_any_pose_and_resolution():
     base = render_view(road, car, np.zeros(3), 0.0, 64, 128)
     turned = render_view(road, car, np.array([0.0, 0.0, 0.6]), 0.0, 64, 128)
     assert np.abs(base.astype(int) - turned).mean() > 5
-    with pytest.raises(ValueError, match="too small"):
+    with pytest.raises(InvalidInputError, match="8..4096"):
         render_view(road, car, np.zeros(3), 0.0, 4, 4)

@@ -101,8 +101,13 @@ def test_pictures_are_png(samples, anchors):
     png = to_png(bev)
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape == (256, 256, 3)
-    with pytest.raises(ValueError, match="scores"):
+    with pytest.raises(InvalidInputError, match="scores"):
         bev_image(sample, anchors, scores[:3])
+    bad = anchors.copy()
+    bad[3, 2, 0] = np.nan
+    with pytest.raises(InvalidInputError) as error:
+        camera_image(sample, bad, scores)
+    assert error.value.field == "trajectories[3]"
 
 
 def test_eval_baselines_cli_json(tmp_path, capsys):
