@@ -43,7 +43,7 @@ class WorkerPool:
     logs: dict[str, Path] = field(default_factory=dict)
     started: int = 0
 
-    def spawn(self) -> str:
+    def spawn(self, extra_args: tuple[str, ...] = ()) -> str:
         self.started += 1
         name = f"fault-w{self.started}"
         log_path = self.log_dir / f"{name}.log"
@@ -52,7 +52,7 @@ class WorkerPool:
             "--queue-url", self.queue_url, "--data-dir", str(self.data_dir),
             "--queue-key-prefix", self.prefix, "--lease-s", str(self.lease_s), "--max-batch", "2",
             "--threads", "1", "--worker-id", name, "--preset", "cpu", "--seed", "0",
-            "--poll-interval-s", "0.05",
+            "--poll-interval-s", "0.05", *extra_args,
         ]  # fmt: skip
         with log_path.open("wb") as log:
             self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)

@@ -75,6 +75,7 @@ class SimulationJobs:
         self._tasks: list[asyncio.Task] = []
         self._worker: subprocess.Popen | None = None
         self._stopping = False
+        self.last_stats: QueueStats | None = None  # refreshed every HEALTH_INTERVAL_S
 
     # --- what the routes need -------------------------------------------------------------------
 
@@ -92,6 +93,11 @@ class SimulationJobs:
 
         config = get_config(self.settings.preset)
         return config.preset, tuple(config.world_model_image_size), config.default_simulation_steps
+
+    def queue_full(self) -> bool:
+        """Whether the queue held ``simulation_max_queued`` jobs at the last check (at most 1 s ago)."""
+        stats = self.last_stats
+        return stats is not None and stats.queued >= self.settings.simulation_max_queued
 
     # --- lifecycle ------------------------------------------------------------------------------
 
@@ -128,6 +134,7 @@ class SimulationJobs:
             self.metrics.queue_up.set(0)
             return None
         self._queue_ok, self._queue_reason = True, "ok"
+        self.last_stats = stats
         self.metrics.queue_up.set(1)
         self.metrics.queue_depth.labels("queued").set(stats.queued)
         self.metrics.queue_depth.labels("running").set(stats.running)

@@ -251,7 +251,14 @@ async def create_simulation(
         seed=body.seed if body.seed is not None else secrets.randbelow(MAX_SEED + 1),
         fps=body.fps or DEFAULT_FPS,
     )
-    # 2. Submit.
+    # 2. Submit, unless too many jobs wait already.
+    if component.queue_full():
+        raise ApiError(
+            503,
+            "queue_full",
+            f"{settings.simulation_max_queued} simulation jobs are waiting; retry later",
+            headers={"Retry-After": "30"},
+        )
     try:
         job, created = await run_in_threadpool(
             component.queue.submit,

@@ -263,3 +263,15 @@ def test_metrics_and_readiness(client: TestClient) -> None:
     assert client.get("/readyz").json()["components"]["simulation"] == {"ready": True, "reason": "ok"}
     text = client.get("/metrics").text
     assert "sim_jobs_submitted_total 1.0" in text and "sim_queue_up 1.0" in text
+
+
+def test_a_full_queue_answers_503_with_retry_after(model, app_settings) -> None:
+    with start(model, **app_settings, simulation_max_queued=2) as client:
+        submit(client)
+        submit(client, seed=1)
+        deadline = time.monotonic() + 10
+        while not client.app.state.simulation.queue_full() and time.monotonic() < deadline:
+            time.sleep(0.1)  # the component refreshes its queue stats every second
+        response = client.post("/simulate", files=frames(), data=body())
+        assert response.status_code == 503 and response.json()["error"]["code"] == "queue_full"
+        assert response.headers["retry-after"] == "30"

@@ -4,6 +4,8 @@ are real 9-frame H.264 files, and the kill -9 fault trial (a small version of
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -60,3 +62,36 @@ def test_kill_9_mid_job_then_the_job_is_reclaimed_and_finishes(backend: str) -> 
     result = run_campaign(backend, trials=2, jobs_per_trial=2, steps=30, lease_s=1.5, redis_url=url)
     assert result["killed_mid_job"] == 2 and result["reclaimed"] >= 2, result
     assert campaign_passed(result), result
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite", "redis"])
+def test_sigterm_releases_a_batch_that_cannot_finish_in_time(backend: str, tmp_path) -> None:
+    import signal
+
+    from worker.faults import WorkerPool
+    from worker.queue import open_queue
+    from worker.testing import delete_prefix, unique_prefix
+
+    prefix = unique_prefix()
+    url = redis_test_url() if backend == "redis" else f"sqlite:///{tmp_path / 'jobs.db'}"
+    queue = open_queue(url, tmp_path, redis_prefix=prefix)
+    pool = WorkerPool(url, tmp_path, prefix, 30.0, tmp_path)
+    try:
+        job_id = queue.submit(JobSpec("cpu", 64, 128, 200, 0, 2.0), sample_input(64, 128))[0].id
+        name = pool.spawn(("--drain-timeout-s", "0"))
+        deadline = time.monotonic() + 120
+        while queue.get(job_id).progress_step < 1:
+            assert time.monotonic() < deadline, "the worker never started the job"
+            time.sleep(0.02)
+        process = pool.processes.pop(name)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=60) == 0
+        job = queue.get(job_id)
+        assert job.status is JobStatus.QUEUED and job.attempts == 0 and job.progress_step == 0
+        assert "released 1 jobs" in pool.logs[name].read_text()
+    finally:
+        pool.stop_all()
+        queue.close()
+        if backend == "redis":
+            delete_prefix(url, prefix)
