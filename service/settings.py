@@ -105,6 +105,9 @@ class Settings(BaseSettings):
     simulation_drain_timeout_s: float = Field(
         default=20.0, ge=0, description="on SIGTERM a worker finishes its batch only if it can within this"
     )
+    simulation_max_queued: int = Field(
+        default=1000, ge=1, description="queued simulation jobs beyond which POST /simulate answers 503"
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod
