@@ -116,7 +116,7 @@ def load_checkpoint(
                 f"expected {list(tensor.shape)}"
             )
     model.load_state_dict(state, strict=True)
-    model.planner.train(False)  # drop cached queries
+    model.planner.clear_query_cache()
     model.vae.clear_padding_cache()
     model.to(device)
     vae_bf16, network_bf16 = default_precision(config.preset, torch.device(device))

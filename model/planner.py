@@ -99,7 +99,7 @@ class MultiModalPlanner(nn.Module):
             init_normal(module)
         for module in (self.offset_head, self.imitation_head, self.sim_heads):
             init_normal(module)
-        self._query_cache: torch.Tensor | None = None
+        self._query_cache: tuple[tuple, torch.Tensor] | None = None
 
     def inherit(
         self, trajectory_encoder: TrajectoryEncoder, patch_proj: nn.Conv2d, condition_proj: nn.Linear
@@ -119,14 +119,27 @@ class MultiModalPlanner(nn.Module):
         return super().train(mode)
 
     def anchor_queries(self) -> torch.Tensor:
-        """(N, d) decoder queries from the anchors; constant in eval mode, so computed once there."""
-        if self._query_cache is not None and not self.training:
-            return self._query_cache
+        """(N, d) decoder queries from the anchors.
+
+        They depend on weights only, so without gradients in eval mode they are computed once per
+        device and autocast dtype (``train()``, ``inherit`` and ``clear_query_cache`` drop them).
+        """
+        cacheable = not self.training and not torch.is_grad_enabled()
+        key = (self.anchors.device, torch.get_autocast_dtype(self.anchors.device.type), self._autocast_on())
+        if cacheable and self._query_cache is not None and self._query_cache[0] == key:
+            return self._query_cache[1]
         encoded = self.trajectory_encoder.encode_anchors(self.anchors)
         queries = self.traj_projector(self.traj_wm_proj(encoded))
-        if not self.training and not torch.is_grad_enabled():
-            self._query_cache = queries
+        if cacheable:
+            self._query_cache = (key, queries)
         return queries
+
+    def _autocast_on(self) -> bool:
+        return torch.is_autocast_enabled(self.anchors.device.type)
+
+    def clear_query_cache(self) -> None:
+        """Forget the cached anchor queries (after changing weights in eval mode)."""
+        self._query_cache = None
 
     def visual_tokens(self, adapted_history: torch.Tensor) -> torch.Tensor:
         """(B, 2, 16, h, w) -> (B, h/2 * w/2, d) tokens with positions."""

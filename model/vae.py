@@ -108,7 +108,8 @@ class CogVideoXVAE(nn.Module):
             zeros = frames.new_zeros(1, channels, HISTORY_CHUNK_FRAMES, height, width)
             with torch.no_grad(), self._autocast(frames.device):
                 moments, conv_cache = self.vae.encoder(zeros)
-            state = (moments, conv_cache)
+            # Cloned: a compiled (CUDA-graph) encoder reuses its output buffers on the next call.
+            state = (moments.clone(), _map_cache(conv_cache, torch.clone))
             if not self.training:
                 self._padding_cache[key] = state
         return state

@@ -147,7 +147,8 @@ class WorldDrive(nn.Module):
                 with torch.device("meta"):
                     model = cls(config, vocabulary)
             else:
-                model = cls(config, vocabulary)
+                with device:  # initialise directly on the target device (fast for the paper preset on GPU)
+                    model = cls(config, vocabulary)
         if device.type != "meta":
             model.to(device)
         default_vae, default_network = default_precision(preset, device)
@@ -184,10 +185,16 @@ class WorldDrive(nn.Module):
         # differences, so on CPU (where simulate is not latency-bound) frames decode in fp32.
         self.vae.decode_bf16 = self.vae_bf16 and self.device.type == "cuda"
 
-    def compile_plan(self) -> None:
-        """``torch.compile`` the planner and rewarder in place (state dict keys are unchanged)."""
-        self.planner.compile(dynamic=False)
-        self.rewarder.compile(dynamic=False)
+    def compile_plan(self, mode: str | None = None) -> None:
+        """``torch.compile`` the plan path's heavy parts in place: VAE encoder, planner decoder, rewarder.
+
+        State dict keys are unchanged. Shapes are static, so each batch size compiles once (call
+        :meth:`warmup`). On CUDA the default mode is ``reduce-overhead`` (CUDA graphs).
+        """
+        if mode is None and self.device.type == "cuda":
+            mode = "reduce-overhead"
+        for module in (self.vae.vae.encoder, self.planner.decoder, self.rewarder):
+            module.compile(dynamic=False, mode=mode)
 
     def set_vocabulary(self, vocabulary: TrajectoryVocabulary) -> None:
         """Swap in another vocabulary of the same size (e.g. fitted on benchmark expert trajectories)."""
@@ -197,7 +204,7 @@ class WorldDrive(nn.Module):
             )
         self.vocabulary = vocabulary
         self.planner.anchors.copy_(vocabulary.tensor().to(self.planner.anchors.device))
-        self.planner.train(self.planner.training)  # drops the cached anchor queries
+        self.planner.clear_query_cache()
 
     # ----------------------------------------------------------------------------- properties
     @property
