@@ -86,6 +86,31 @@ def convex_overlap(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     return ~np.any(separated & ~degenerate, axis=-1)
 
 
+def boxes_overlap(
+    center_a: np.ndarray,
+    heading_a: np.ndarray,
+    half_a: np.ndarray,
+    center_b: np.ndarray,
+    heading_b: np.ndarray,
+    half_b: np.ndarray,
+) -> np.ndarray:
+    """Whether oriented rectangles intersect (separating axes, touching counts), vectorised.
+
+    Centres (..., 2), headings (...), half sizes (..., 2) = (half length, half width); broadcast.
+    Same answer as ``convex_overlap`` on their corners, with 4 axes and no corner arrays.
+    """
+    dx, dy = center_b[..., 0] - center_a[..., 0], center_b[..., 1] - center_a[..., 1]
+    ca, sa, cb, sb = np.cos(heading_a), np.sin(heading_a), np.cos(heading_b), np.sin(heading_b)
+    c = np.abs(ca * cb + sa * sb)  # |cos(ha - hb)|
+    s = np.abs(sa * cb - ca * sb)  # |sin(ha - hb)|
+    la, wa, lb, wb = half_a[..., 0], half_a[..., 1], half_b[..., 0], half_b[..., 1]
+    on_a1 = np.abs(dx * ca + dy * sa) <= la + lb * c + wb * s
+    on_a2 = np.abs(-dx * sa + dy * ca) <= wa + lb * s + wb * c
+    on_b1 = np.abs(dx * cb + dy * sb) <= la * c + wa * s + lb
+    on_b2 = np.abs(-dx * sb + dy * cb) <= la * s + wa * c + wb
+    return on_a1 & on_a2 & on_b1 & on_b2
+
+
 # ---------------------------------------------------------------------------------------------
 # Polylines
 

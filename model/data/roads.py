@@ -17,6 +17,7 @@ from functools import cached_property
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
 from model.data.geometry import (
@@ -127,8 +128,40 @@ class RoadMap:
     def route_line(self) -> LineString:
         return LineString(self.route)
 
+    @cached_property
+    def _route_tree(self) -> cKDTree:
+        return cKDTree(self.route)
 
-_CACHED_GEOMETRIES = ("drivable_area", "lane_polygons", "route_area", "intersection_area", "route_line")
+    def route_progress(self, points: np.ndarray) -> np.ndarray:
+        """Arc length along the route of each (K, 2) point's nearest route point (shapely's
+        ``line_locate_point``), found among the two segments next to the nearest vertex."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        route = self.route
+        cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(route, axis=0).T))])
+        _, nearest = self._route_tree.query(points)
+        best_s, best_d = np.zeros(len(points)), np.full(len(points), np.inf)
+        for offset in (-1, 0):
+            start = np.clip(nearest + offset, 0, len(route) - 2)
+            a, b = route[start], route[start + 1]
+            seg = b - a
+            length2 = np.maximum((seg**2).sum(-1), 1e-12)
+            u = np.clip(((points - a) * seg).sum(-1) / length2, 0.0, 1.0)
+            foot = a + u[:, None] * seg
+            d = ((points - foot) ** 2).sum(-1)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_s = np.where(better, cumulative[start] + u * np.sqrt(length2), best_s)
+        return best_s
+
+
+_CACHED_GEOMETRIES = (
+    "drivable_area",
+    "lane_polygons",
+    "route_area",
+    "intersection_area",
+    "route_line",
+    "_route_tree",
+)
 
 # ---------------------------------------------------------------------------------------------
 # Roads

@@ -42,9 +42,15 @@ from scipy.interpolate import CubicSpline
 from scipy.signal import savgol_filter
 
 from model.data.agents import DT_S, T0_INDEX, AgentTracks
-from model.data.geometry import box_corners, convex_overlap
+from model.data.geometry import box_corners, boxes_overlap, convex_overlap
 from model.data.roads import RoadMap
-from model.types import NUM_POSES, POSE_INTERVAL_S, InvalidInputError, validate_trajectory
+from model.types import (
+    MAX_POSE_DISTANCE_M,
+    NUM_POSES,
+    POSE_INTERVAL_S,
+    InvalidInputError,
+    validate_trajectory,
+)
 
 # nuPlan's get_pacifica_parameters()
 EGO_LENGTH_M = 5.176
@@ -244,6 +250,19 @@ def _first_key(keys: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarra
     return first
 
 
+def _validate_batch(trajectories: np.ndarray) -> None:
+    """``validate_trajectory`` on every plan, vectorised; the first bad one raises, naming its index."""
+    ok = trajectories.shape[1:] == (NUM_POSES, 3)
+    if ok:
+        finite = np.isfinite(trajectories).all(axis=(1, 2))
+        near = (np.hypot(trajectories[..., 0], trajectories[..., 1]) <= MAX_POSE_DISTANCE_M).all(axis=1)
+        headings = (np.abs(trajectories[..., 2]) <= 4 * np.pi).all(axis=1)
+        ok = bool((finite & near & headings).all())
+    if not ok:
+        for i, trajectory in enumerate(trajectories):
+            validate_trajectory(trajectory, field=f"trajectories[{i}]")
+
+
 class PDMScorer:
     """Scores (N, 8, 3) trajectories against a ``ScorerContext`` (see the module docstring)."""
 
@@ -259,8 +278,7 @@ class PDMScorer:
             raise InvalidInputError(
                 "trajectories", f"expected (N, {NUM_POSES}, 3) poses, got shape {list(trajectories.shape)}"
             )
-        for i, trajectory in enumerate(trajectories):
-            validate_trajectory(trajectory, field=f"trajectories[{i}]")
+        _validate_batch(trajectories)
         states = trajectories_to_states(trajectories, context.ego_velocity, context.ego_acceleration)
         return self.score_states(states, context, joint=joint)
 
@@ -320,26 +338,32 @@ class PDMScorer:
         ego_radius = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2
         n_agents = len(agents)
 
-        def overlaps(ego_corners: np.ndarray, ego_centers: np.ndarray, agent_time: np.ndarray):
+        ego_half = np.array([EGO_LENGTH_M / 2, EGO_WIDTH_M / 2])
+        a_half = agents.sizes[:, :2] / 2
+
+        def overlaps(ego_centers: np.ndarray, agent_time: np.ndarray):
             """Intersecting (proposal, time, agent) triples; agent_time (T,) indexes agents' steps."""
             if n_agents == 0:
                 empty = np.zeros(0, dtype=np.int64)
                 return empty, empty, empty
             d = ego_centers[:, :, None, :] - a_poses[:, agent_time, :2].transpose(1, 0, 2)[None]
-            near = np.hypot(d[..., 0], d[..., 1]) <= ego_radius + a_radius[None, None, :] + 1e-6
+            near = d[..., 0] ** 2 + d[..., 1] ** 2 <= (ego_radius + a_radius[None, None, :] + 1e-6) ** 2
             near &= a_valid[:, agent_time].T[None]
             p, t, a = np.nonzero(near)
-            hit = convex_overlap(ego_corners[p, t], a_corners[a, agent_time[t]])
+            agent_pose = a_poses[a, agent_time[t]]
+            hit = boxes_overlap(
+                ego_centers[p, t], heading[p, t], ego_half, agent_pose[:, :2], agent_pose[:, 2], a_half[a]
+            )
             return p[hit], t[hit], a[hit]
 
         steps = np.arange(n_time)
         # tracks already in collision at t = 0 (NAVSIM observation.collided_track_ids)
-        p0, _, a0 = overlaps(corners[:1, :1], centers[:1, :1], steps[:1])
+        p0, _, a0 = overlaps(centers[:1, :1], steps[:1])
         initially_collided = np.zeros(n_agents, dtype=bool)
         initially_collided[a0] = True
 
         # ---- NC
-        p, t, a = overlaps(corners, centers, steps)
+        p, t, a = overlaps(centers, steps)
         keep = ~initially_collided[a]
         p, t, a = p[keep], t[keep], a[keep]
         stopped_ego = speed[p, t] <= STOPPED_EGO_SPEED
@@ -367,9 +391,8 @@ class PDMScorer:
         keys, groups, danger = [], [], []
         direction = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]
         for step_index, delta in enumerate(TTC_STEPS):
-            moved = corners + (direction * delta * DT_S)[:, :, None, :]
             moved_centers = centers + direction * delta * DT_S
-            p, t, a = overlaps(moved, moved_centers, steps + delta)
+            p, t, a = overlaps(moved_centers, steps + delta)
             keep = ~initially_collided[a] & (speed[p, t] >= TTC_STOPPED_SPEED)
             p, t, a = p[keep], t[keep], a[keep]
             angle = _relative_angle_deg(rear_axle[p, t], heading[p, t], a_poses[a, t + delta, :2])
@@ -389,8 +412,7 @@ class PDMScorer:
             offenders[g // max(n_agents, 1)].add(int(g % max(n_agents, 1)))
 
         # ---- Progress along the route centreline (box centre, start to end)
-        ends = np.concatenate([centers[:, 0], centers[:, -1]])
-        located = shapely.line_locate_point(road_map.route_line, shapely.points(ends))
+        located = road_map.route_progress(np.concatenate([centers[:, 0], centers[:, -1]]))
         progress = np.clip(located[n:] - located[:n], 0.0, None)
 
         comfort = comfort_checks(states).all(-1).astype(np.float64)
