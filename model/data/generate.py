@@ -44,6 +44,15 @@ from model.data.geometry import (
 )
 from model.data.roads import BuiltRoads, build_intersection, build_straight_or_curve
 from model.data.sample import POSE_TIMES_S, DrivingSample
+from model.evaluation.pdm import (
+    EGO_FRONT_M,
+    EGO_LENGTH_M,
+    EGO_REAR_M,
+    EGO_WIDTH_M,
+    REAR_AXLE_TO_CENTER_M,
+    PDMScorer,
+    ScorerContext,
+)
 from model.types import EgoStatus
 
 SPLITS = ("train", "val", "test")
@@ -166,7 +175,7 @@ def _populate(
     if rng.random() < 0.7:
         size = _vehicle_size(rng)
         gap = rng.uniform(max(6.0, 1.2 * v_ego0), 45.0)
-        s0 = s_ego0 + 4.049 + gap + size[0] / 2
+        s0 = s_ego0 + EGO_FRONT_M + gap + size[0] / 2
         mode = rng.choice(["cruise", "brake", "stopped"], p=[0.45, 0.35, 0.2])
         speed = 0.0 if mode == "stopped" else rng.uniform(0.3, 1.0) * max(cruise, 4.0)
         vehicle = Vehicle(
@@ -203,7 +212,7 @@ def _populate(
     # A follower behind the ego.
     if rng.random() < 0.5:
         size = _vehicle_size(rng)
-        s0 = s_ego0 - 1.127 - rng.uniform(5.0, 20.0) - size[0] / 2
+        s0 = s_ego0 - EGO_REAR_M - rng.uniform(5.0, 20.0) - size[0] / 2
         speed = max(0.0, v_ego0 + rng.uniform(-1.0, 3.0))
         traffic.add(
             "route",
@@ -297,7 +306,7 @@ def _reference(
             for i, (s, half) in enumerate(leaders)
         ]
         vehicles.append(
-            Vehicle("ego", s_t0, v_t0, fraction * cruise, 4.049, 1.127, params=ego_params, a0=a_t0)
+            Vehicle("ego", s_t0, v_t0, fraction * cruise, EGO_FRONT_M, EGO_REAR_M, params=ego_params, a0=a_t0)
         )
         runs = simulate_path(route, vehicles, steps, start_time_s=0.0)
         poses = route.poses(runs["ego"].s[5::5])
@@ -306,8 +315,6 @@ def _reference(
 
 
 def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -> DrivingSample | None:
-    from model.evaluation.pdm import PDMScorer, ScorerContext
-
     kind = rng.choice(["straight", "curve", "intersection"], p=[0.25, 0.3, 0.45])
     n_forward = int(rng.integers(1, 4))
     n_backward = int(rng.integers(1, 3))
@@ -328,7 +335,7 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
         max_accel=float(rng.uniform(1.2, 1.8)), max_decel=3.2, max_jerk=3.0, max_lateral_accel=2.5
     )
     traffic = _populate(rng, built, route, s_init, v_t0_guess, cruise)
-    ego = Vehicle("ego", s_init, v_t0_guess, cruise, 4.049, 1.127, params=ego_params)
+    ego = Vehicle("ego", s_init, v_t0_guess, cruise, EGO_FRONT_M, EGO_REAR_M, params=ego_params)
     traffic.by_path.setdefault("route", []).append(ego)
 
     runs: dict[str, PathRun] = {}
@@ -380,8 +387,10 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
     if len(agents):
         hist = slice(0, T0_INDEX + 1)
         ego_hist = ego_poses[hist]
-        centre = ego_hist[:, :2] + 1.461 * np.stack([np.cos(ego_hist[:, 2]), np.sin(ego_hist[:, 2])], -1)
-        ego_box = box_corners(centre, ego_hist[:, 2], 5.176 + 1.0, 2.297 + 0.6)
+        centre = ego_hist[:, :2] + REAR_AXLE_TO_CENTER_M * np.stack(
+            [np.cos(ego_hist[:, 2]), np.sin(ego_hist[:, 2])], -1
+        )
+        ego_box = box_corners(centre, ego_hist[:, 2], EGO_LENGTH_M + 1.0, EGO_WIDTH_M + 0.6)
         agent_box = box_corners(
             agents.poses[:, hist, :2],
             agents.poses[:, hist, 2],
