@@ -1,7 +1,8 @@
 """``worlddrive bench plan``: capacity and latency of ``POST /plan`` over HTTP, batching on vs off.
 
-For each configuration (by default it starts the server itself on 127.0.0.1, once with batching on
-and once with ``WORLDDRIVE_MAX_BATCH_SIZE=1``, one after the other so they never share the CPU):
+By default it starts two servers on 127.0.0.1, batching on and ``WORLDDRIVE_MAX_BATCH_SIZE=1``
+(or benches ``--url``). Only one server is loaded at a time, and the two servers' levels alternate,
+so on a shared CPU whose load drifts both see the same conditions. For each server:
 
 1. overhead: sequential requests (batch 1): client-side latency vs the server's model time;
 2. capacity: the highest Poisson rate whose p99 stays within the budget, every non-200 answer
@@ -31,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from service.loadgen import (
+    LevelResult,
     example_frames,
     http_request,
     multipart_plan_body,
@@ -125,37 +127,45 @@ def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
     }
 
 
-def find_capacity(
-    url: str, request: bytes, start_rps: float, options: BenchOptions
-) -> tuple[float, list[dict[str, Any]]]:
-    """Highest offered rate whose SLO p99 (non-200 = miss) stays within the budget."""
-    levels: list[dict[str, Any]] = []
-    passed: float | None = None
-    failed: float | None = None
-    rate = start_rps
-    for step in range(options.search_steps):
-        duration = max(options.search_level_s, options.min_search_requests / rate)
-        result = asyncio.run(run_level(url, request, rate, duration, seed=options.seed + step))
+class CapacitySearch:
+    """Highest offered rate whose SLO p99 (every non-200 a miss) stays within the budget: a geometric
+    ramp up to the first miss (or down to the first pass), then bisection to within 8 %."""
+
+    def __init__(self, start_rps: float, options: BenchOptions) -> None:
+        self.options = options
+        self.rate: float | None = start_rps  # the next level to run; None when done
+        self.passed: float | None = None
+        self.failed: float | None = None
+        self.levels: list[dict[str, Any]] = []
+
+    @property
+    def capacity(self) -> float:
+        return self.passed or 0.0
+
+    def record(self, result: LevelResult) -> dict[str, Any]:
+        assert self.rate is not None
         summary = result.summary()
-        ok = result.slo_percentile_ms(99) <= options.budget_ms
+        ok = result.slo_percentile_ms(99) <= self.options.budget_ms
         summary["meets_slo"] = ok
-        levels.append(summary)
-        print(_level_line("search", summary), flush=True)
+        self.levels.append(summary)
+        rate = self.rate
         if ok:
-            passed = rate
+            self.passed = rate
         else:
-            failed = rate
-        if not ok and (summary["ok_ms"]["p50"] or 0.0) > options.budget_ms:
-            break  # even the median request misses: the model alone is slower than the budget here
-        if failed is None:
-            rate *= 1.35
-        elif passed is None:
-            rate /= 1.6
+            self.failed = rate
+        if len(self.levels) >= self.options.search_steps:
+            self.rate = None
+        elif not ok and (summary["ok_ms"]["p50"] or 0.0) > self.options.budget_ms:
+            self.rate = None  # even the median request misses: the model alone is slower than the budget
+        elif self.failed is None:
+            self.rate = rate * 1.35
+        elif self.passed is None:
+            self.rate = rate / 1.6
+        elif self.failed / self.passed < 1.08:
+            self.rate = None
         else:
-            if failed / passed < 1.08:
-                break
-            rate = math.sqrt(passed * failed)
-    return (passed or 0.0), levels
+            self.rate = math.sqrt(self.passed * self.failed)
+        return summary
 
 
 def _level_line(label: str, s: dict[str, Any]) -> str:
@@ -170,42 +180,83 @@ def _level_line(label: str, s: dict[str, Any]) -> str:
     )
 
 
-def bench_server(base: str, label: str, options: BenchOptions) -> dict[str, Any]:
-    """Every step against one running server."""
+@dataclass
+class Target:
+    """One server under test."""
+
+    label: str
+    base: str
+    request: bytes
+    info: dict[str, Any]
+    search: CapacitySearch | None = None
+
+
+def make_target(base: str, label: str, options: BenchOptions) -> Target:
     frames = example_frames(options.frame_height, options.frame_width, options.seed)
     ego = {"velocity": [8.0, 0.0], "acceleration": [0.0, 0.0], "driving_command": "straight"}
     body, content_type = multipart_plan_body(frames, ego, options.k)
     request = http_request(f"{base}/plan", body, content_type, headers={"Authorization": _auth_header()})
-    info = _get_json(f"{base}/info")
-    print(f"\n== {label}: {info['batching']}", flush=True)
-    overhead = measure_overhead(f"{base}/plan", request, options.overhead_requests)
-    print(f"  batch-1 overhead: {overhead}", flush=True)
-    exec_1 = float(info["batching"]["batch_exec_ms"].get("1", 30.0)) / 1000
-    capacity, search = find_capacity(f"{base}/plan", request, 0.45 / max(exec_1, 1e-3), options)
-    print(f"  capacity (p99 <= {options.budget_ms:g} ms, non-200 = miss): {capacity:.2f} req/s", flush=True)
-    result: dict[str, Any] = {
-        "label": label,
-        "batching": info["batching"],
-        "overhead_batch1": overhead,
-        "capacity_rps": round(capacity, 2),
-        "search": search,
-    }
-    if capacity > 0:
-        before = _metric_sum_count(base, "plan_batch_size")
-        half_s = max(options.level_s, options.min_level_requests / (capacity / 2))
-        half = asyncio.run(run_level(f"{base}/plan", request, capacity / 2, half_s, seed=101))
-        after = _metric_sum_count(base, "plan_batch_size")
-        result["half_capacity"] = half.summary()
-        batches = after[1] - before[1]
-        result["half_capacity"]["mean_batch_size"] = (
-            round((after[0] - before[0]) / batches, 2) if batches else None
+    return Target(label, base, request, _get_json(f"{base}/info"))
+
+
+def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str, Any]]:
+    """Every step, with the servers' levels interleaved so they see the same (shared) machine."""
+    results: dict[str, dict[str, Any]] = {}
+    for target in targets:
+        print(f"\n== {target.label}: {target.info['batching']}", flush=True)
+        overhead = measure_overhead(f"{target.base}/plan", target.request, options.overhead_requests)
+        print(f"  batch-1 overhead: {overhead}", flush=True)
+        exec_1 = float(target.info["batching"]["batch_exec_ms"].get("1", 30.0)) / 1000
+        target.search = CapacitySearch(0.45 / max(exec_1, 1e-3), options)
+        results[target.label] = {
+            "label": target.label,
+            "batching": target.info["batching"],
+            "overhead_batch1": overhead,
+        }
+    print("\n== capacity search (levels alternate between the servers)", flush=True)
+    step = 0
+    while any(t.search is not None and t.search.rate is not None for t in targets):
+        for target in targets:
+            search = target.search
+            if search is None or search.rate is None:
+                continue
+            duration = max(options.search_level_s, options.min_search_requests / search.rate)
+            level = asyncio.run(
+                run_level(
+                    f"{target.base}/plan", target.request, search.rate, duration, seed=options.seed + step
+                )
+            )
+            print(_level_line(target.label, search.record(level)), flush=True)
+        step += 1
+    for target in targets:
+        assert target.search is not None
+        results[target.label]["capacity_rps"] = round(target.search.capacity, 2)
+        results[target.label]["search"] = target.search.levels
+        print(
+            f"  {target.label}: capacity (p99 <= {options.budget_ms:g} ms, non-200 = miss) "
+            f"{target.search.capacity:.2f} req/s",
+            flush=True,
         )
-        print(_level_line("half", result["half_capacity"]), flush=True)
-        double_s = max(options.level_s / 2, options.min_level_requests / (capacity * 2))
-        double = asyncio.run(run_level(f"{base}/plan", request, capacity * 2, double_s, seed=202))
-        result["double_capacity"] = double.summary()
-        print(_level_line("2x", result["double_capacity"]), flush=True)
-    return result
+    for name, factor, seconds in (
+        ("half_capacity", 0.5, options.level_s),
+        ("double_capacity", 2.0, options.level_s / 2),
+    ):
+        print(f"\n== {name.replace('_', ' ')}", flush=True)
+        for target in targets:
+            assert target.search is not None
+            if target.search.capacity <= 0:
+                continue
+            rate = target.search.capacity * factor
+            before = _metric_sum_count(target.base, "plan_batch_size")
+            duration = max(seconds, options.min_level_requests / rate)
+            level = asyncio.run(run_level(f"{target.base}/plan", target.request, rate, duration, seed=101))
+            after = _metric_sum_count(target.base, "plan_batch_size")
+            summary = level.summary()
+            batches = after[1] - before[1]
+            summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
+            results[target.label][name] = summary
+            print(_level_line(target.label, summary), flush=True)
+    return [results[t.label] for t in targets]
 
 
 def _auth_header() -> str:
@@ -220,21 +271,24 @@ def run(
     """Bench ``url``, or spawn a server per mode ('on': the model's max batch, 'off': batch 1)."""
     report: dict[str, Any] = {"options": options.__dict__, "machine": _machine(), "runs": []}
     if url is not None:
-        report["runs"].append(bench_server(url.rstrip("/"), "given server", options))
+        report["runs"] = bench_targets([make_target(url.rstrip("/"), "given server", options)], options)
         return report
-    for mode in modes:
-        env = {
-            "WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms),
-            # /plan alone: no simulation worker process, a throwaway job queue (override with --server-env).
-            "WORLDDRIVE_SIMULATION_WORKER": "off",
-            "WORLDDRIVE_DATA_DIR": tempfile.mkdtemp(prefix="worlddrive-bench-"),
-            **server_env,
-        }
-        if mode == "off":
-            env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
-        log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")
-        with spawned_server(env, log_path) as base:
-            report["runs"].append(bench_server(base, f"batching {mode}", options))
+    with contextlib.ExitStack() as servers:
+        targets = []
+        for mode in modes:  # started one after the other: each warms up on a quiet(er) machine
+            env = {
+                "WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms),
+                # /plan alone: no simulation worker process, a throwaway job queue (--server-env overrides).
+                "WORLDDRIVE_SIMULATION_WORKER": "off",
+                "WORLDDRIVE_DATA_DIR": tempfile.mkdtemp(prefix="worlddrive-bench-"),
+                **server_env,
+            }
+            if mode == "off":
+                env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
+            log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")
+            base = servers.enter_context(spawned_server(env, log_path))
+            targets.append(make_target(base, f"batching {mode}", options))
+        report["runs"] = bench_targets(targets, options)
     runs = {r["label"]: r for r in report["runs"]}
     if "batching on" in runs and "batching off" in runs and runs["batching off"]["capacity_rps"]:
         report["capacity_ratio_on_vs_off"] = round(

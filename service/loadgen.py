@@ -120,10 +120,11 @@ class ConnectionPool:
                 partial = getattr(error, "partial", b"")
                 if not reused or partial:
                     raise
-            return await self._exchange(request, keep_body)  # the server had timed out an idle connection
+            # The server had timed out that idle connection: retry on a new one.
+            return await self._exchange(request, keep_body, fresh=True)
 
-    async def _exchange(self, request: bytes, keep_body: bool) -> tuple[int, bytes]:
-        if self.idle:
+    async def _exchange(self, request: bytes, keep_body: bool, fresh: bool = False) -> tuple[int, bytes]:
+        if self.idle and not fresh:
             reader, writer = self.idle.pop()
         else:
             reader, writer = await asyncio.open_connection(self.host, self.port)
@@ -172,7 +173,7 @@ class LevelResult:
     def statuses(self) -> dict[str, int]:
         counts: dict[str, int] = {}
         for sample in self.samples:
-            key = str(sample.status) if sample.status else "connection_error"
+            key = str(sample.status) if sample.status else f"error {sample.body.decode()[:60]}"
             counts[key] = counts.get(key, 0) + 1
         return dict(sorted(counts.items()))
 
@@ -250,8 +251,8 @@ async def run_level(
     async def one(scheduled: float) -> None:
         try:
             status, body = await pool.send(request, keep_bodies)
-        except (OSError, asyncio.IncompleteReadError, ValueError):
-            status, body = 0, b""
+        except (OSError, asyncio.IncompleteReadError, ValueError) as error:
+            status, body = 0, f"{type(error).__name__}: {error}".encode()
         samples.append(Sample(scheduled, loop.time(), status, body))
 
     tasks = []
