@@ -29,7 +29,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service import health, plan
-from service.auth import ApiKeyMiddleware
+from service.auth import PUBLIC_PATHS, ApiKeyMiddleware
 from service.errors import install_error_handlers
 from service.lifecycle import Components
 from service.limits import BodyLimitMiddleware
@@ -82,9 +82,16 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
     app.state.simulation = simulation
     app.include_router(simulate_router)
 
+    from service.web import PUBLIC_PATHS as WEB_PUBLIC_PATHS
+    from service.web import router as web_router
+
+    app.include_router(web_router)  # the browser page at / and its helpers under /web/
+
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.api_keys:  # outermost: unauthenticated requests are refused before anything else
-        app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
+        app.add_middleware(
+            ApiKeyMiddleware, keys=settings.api_keys, public_paths=PUBLIC_PATHS | WEB_PUBLIC_PATHS
+        )
     app.openapi = lambda: _openapi(app, bool(settings.api_keys))  # type: ignore[method-assign]
     return app
 

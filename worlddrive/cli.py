@@ -17,8 +17,10 @@ from collections.abc import Callable, Sequence
 COMMAND_MODULES: tuple[str, ...] = (
     "model.bench",  # bench model
     "model.evaluation.cli",  # eval baselines
+    "model.training.cli",  # train vae|world-model|planner|rewarder|all, eval plan|world-model
     "service.cli",  # serve, bench plan
     "worker.cli",  # worker, bench simulate
+    "service.loadtest.cli",  # loadtest
 )
 
 # Command groups: `worlddrive <group> <command>`.
