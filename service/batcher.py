@@ -26,7 +26,6 @@ import collections
 import contextlib
 import logging
 import math
-import statistics
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -69,27 +68,32 @@ class BatchObserver(Protocol):
 
 
 class BatchCostModel:
-    """Expected execution time of a batch of ``n``: a running median per size (robust to the spikes of a
-    shared CPU), and a least-squares line through the sizes seen for the others."""
+    """Expected execution time of a batch of ``n``: a running quantile per size over the last
+    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter), and a
+    least-squares line through the sizes seen for the others."""
 
-    def __init__(self, window: int = 31) -> None:
+    def __init__(self, window: int = 31, quantile: float = 0.9) -> None:
+        if not 0.0 <= quantile <= 1.0:
+            raise ValueError("quantile must be within [0, 1]")
         self.window = window
+        self.quantile = quantile
         self._samples: dict[int, collections.deque[float]] = {}
-        self._median: dict[int, float] = {}
+        self._estimate: dict[int, float] = {}
         self._lock = threading.Lock()
 
     def observe(self, size: int, seconds: float) -> None:
         with self._lock:
             samples = self._samples.setdefault(size, collections.deque(maxlen=self.window))
             samples.append(seconds)
-            self._median[size] = statistics.median(samples)
+            ordered = sorted(samples)
+            self._estimate[size] = ordered[math.ceil(self.quantile * (len(ordered) - 1))]
 
     def estimate(self, size: int) -> float:
         """Seconds for a batch of ``size``; 0 before any observation (admission is then optimistic)."""
         with self._lock:
-            if size in self._median:
-                return self._median[size]
-            points = sorted(self._median.items())
+            if size in self._estimate:
+                return self._estimate[size]
+            points = sorted(self._estimate.items())
         if not points:
             return 0.0
         if len(points) == 1:
@@ -104,7 +108,7 @@ class BatchCostModel:
 
     def snapshot(self) -> dict[int, float]:
         with self._lock:
-            return dict(sorted(self._median.items()))
+            return dict(sorted(self._estimate.items()))
 
 
 @dataclass(frozen=True)

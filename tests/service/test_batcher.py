@@ -293,6 +293,9 @@ def test_cost_model_interpolates_between_and_beyond_observed_sizes():
     assert cost.estimate(1) == pytest.approx(0.010) and cost.estimate(2) == pytest.approx(0.020)
     cost.observe(4, 0.016)
     assert cost.estimate(2) == pytest.approx(0.012) and cost.estimate(8) == pytest.approx(0.024)
-    cost.observe(1, 0.030)
-    cost.observe(1, 5.0)  # a spike of a shared CPU barely moves the running median
+    for _ in range(10):
+        cost.observe(1, 0.030)
+    cost.observe(1, 5.0)  # one spike of a shared CPU in eleven runs: the 90th percentile ignores it
     assert cost.estimate(1) == pytest.approx(0.030)
+    cost.observe(1, 0.040)
+    assert cost.estimate(1) == pytest.approx(0.040)  # ... but follows the upper side of the jitter
