@@ -13,6 +13,7 @@ import json
 import platform
 import statistics
 import sys
+import time
 from typing import Any
 
 STAGES = ("encoders", "planner", "rewarder", "total")
@@ -46,7 +47,8 @@ def percentile(values: list[float], q: float) -> float:
 def measure(
     model: Any, batch: int, k: int, runs: int, warmup: int, seed: int = 0
 ) -> dict[str, dict[str, float]]:
-    """Per-stage median / p99 / mean milliseconds of ``model.plan`` over ``runs`` calls."""
+    """Per-stage median / p99 / mean wall milliseconds of ``model.plan`` over ``runs`` calls, plus the
+    median process CPU milliseconds of a whole call (``total.cpu_median_ms``)."""
     import torch
 
     generator = torch.Generator().manual_seed(seed)
@@ -56,11 +58,14 @@ def measure(
     for _ in range(warmup):
         model.plan(frames, ego, k=k)
     samples: dict[str, list[float]] = {stage: [] for stage in STAGES}
+    cpu_ms: list[float] = []
     for _ in range(runs):
+        cpu_start = time.process_time()
         timing = model.plan(frames, ego, k=k).timing_ms
+        cpu_ms.append((time.process_time() - cpu_start) * 1e3)
         for stage in STAGES:
             samples[stage].append(timing[stage])
-    return {
+    stats = {
         stage: {
             "median_ms": statistics.median(values),
             "p99_ms": percentile(values, 0.99),
@@ -68,6 +73,9 @@ def measure(
         }
         for stage, values in samples.items()
     }
+    # Process CPU time per call (all threads): steadier than wall time on a shared machine.
+    stats["total"]["cpu_median_ms"] = statistics.median(cpu_ms)
+    return stats
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,4 +127,5 @@ def run(args: argparse.Namespace) -> int:
     for stage in STAGES:
         row = stats[stage]
         print(f"{stage:<10} {row['median_ms']:>10.2f} {row['p99_ms']:>10.2f} {row['mean_ms']:>10.2f}")
+    print(f"(process CPU time per call, all threads: median {stats['total']['cpu_median_ms']:.2f} ms)")
     return 0
