@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import re
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 from fastapi.testclient import TestClient
@@ -107,19 +108,26 @@ def test_draining_drops_readiness_and_refuses_new_work(model):
         assert refused.status_code == 503 and refused.json()["error"]["code"] == "not_accepting"
 
 
-def test_shutdown_finishes_in_flight_requests(model):
-    results = []
+def test_shutdown_drains_queued_requests(model):
+    results: list[int] = []
     with make_client(model, warmup=False, max_batch_size=1) as closing:
+        planner = closing.app.state.planner
 
-        def call(_: int):
+        def call(_: int) -> None:
             results.append(closing.post("/plan", files=frame_files(), data=form(k=1)).status_code)
 
-        workers = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+        workers = [threading.Thread(target=call, args=(i,)) for i in range(6)]
         for worker in workers:
             worker.start()
+        deadline = time.monotonic() + 30
+        # Wait until every request is queued, running (one at a time) or done, and some still wait.
+        while planner.batcher.queue_depth + len(results) < 5 and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        assert planner.batcher.queue_depth >= 1, "the requests finished before shutdown began"
+        closing.portal.call(planner.stop)  # the lifespan's shutdown step: refuse new work, finish the queue
         for worker in workers:
             worker.join()
-    assert results == [200, 200, 200, 200]
+    assert results == [200] * 6
 
 
 KEY = "test-key-0123456789"
