@@ -69,8 +69,9 @@ class BatchObserver(Protocol):
 
 class BatchCostModel:
     """Expected execution time of a batch of ``n``: a running quantile per size over the last
-    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter), and a
-    least-squares line through the sizes seen for the others."""
+    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter; the
+    median while fewer than 10 runs are known), and a least-squares line through the sizes seen for
+    the others."""
 
     def __init__(self, window: int = 31, quantile: float = 0.9) -> None:
         if not 0.0 <= quantile <= 1.0:
@@ -86,7 +87,9 @@ class BatchCostModel:
             samples = self._samples.setdefault(size, collections.deque(maxlen=self.window))
             samples.append(seconds)
             ordered = sorted(samples)
-            self._estimate[size] = ordered[math.ceil(self.quantile * (len(ordered) - 1))]
+            # Few runs (the warm-up's): their median, or a single spike would set the estimate.
+            quantile = self.quantile if len(ordered) >= 10 else 0.5
+            self._estimate[size] = ordered[math.ceil(quantile * (len(ordered) - 1))]
 
     def estimate(self, size: int) -> float:
         """Seconds for a batch of ``size``; 0 before any observation (admission is then optimistic)."""

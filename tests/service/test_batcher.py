@@ -299,3 +299,10 @@ def test_cost_model_interpolates_between_and_beyond_observed_sizes():
     assert cost.estimate(1) == pytest.approx(0.030)
     cost.observe(1, 0.040)
     assert cost.estimate(1) == pytest.approx(0.040)  # ... but follows the upper side of the jitter
+
+
+def test_cost_model_uses_the_median_of_a_few_warm_up_runs():
+    cost = BatchCostModel()
+    for seconds in (0.010, 0.500, 0.012):  # one warm-up run hit a busy moment of the machine
+        cost.observe(2, seconds)
+    assert cost.estimate(2) == pytest.approx(0.012)
