@@ -1,0 +1,292 @@
+"""``worlddrive train vae|world-model|planner|rewarder|all`` and ``worlddrive eval plan|world-model``.
+
+Every train command runs unchanged under ``torchrun --nproc-per-node N`` (DDP: gloo on CPU, NCCL
+on GPU). Heavy imports happen inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
+DEFAULT_RUN_ROOT = "runs/curriculum"
+
+# Per-phase defaults sized for the 2-core CPU curriculum: (steps, batch per replica, lr).
+PHASE_DEFAULTS = {
+    "vae": (300, 4, 1e-3),
+    "world-model": (1500, 16, 5e-4),
+    "planner": (1500, 32, 5e-4),
+    "rewarder": (800, 32, 3e-4),
+}
+PHASE_HELP = {
+    "vae": "phase 0 (cpu preset): fit the small causal VAE on procedural frames, then freeze it",
+    "world-model": "phase 1: TA-DWM diffusion loss on history latents + expert/counterfactual trajectories",
+    "planner": "phase 2: planner with L_plan and PDM targets for all anchors, on inherited frozen encoders",
+    "rewarder": "phase 3: Future-aware Rewarder (Bradley-Terry on true PDMS + L_align to the frozen TA-DiT)",
+}
+
+
+def register(cli) -> None:
+    for phase, help_text in PHASE_HELP.items():
+        parser = cli.add_command(phase, help_text, _train_phase(phase), group="train")
+        _add_common(parser)
+        steps, batch, lr = PHASE_DEFAULTS[phase]
+        parser.add_argument("--init", default=None, help="checkpoint directory to start from")
+        parser.add_argument("--out", required=True, help="checkpoint directory to write")
+        parser.add_argument(
+            "--run-dir", required=True, help="state.pt, metrics.csv, tensorboard/ of this run"
+        )
+        parser.add_argument(
+            "--steps", type=_positive, default=steps, help=f"optimiser steps (default {steps})"
+        )
+        parser.add_argument(
+            "--batch-size", type=_positive, default=batch, help=f"per replica (default {batch})"
+        )
+        parser.add_argument("--lr", type=float, default=lr, help=f"peak learning rate (default {lr})")
+        _add_phase_knobs(parser, phase)
+
+    everything = cli.add_command(
+        "all", "the whole curriculum: vae -> world-model -> planner -> rewarder", _train_all, group="train"
+    )
+    _add_common(everything)
+    everything.add_argument(
+        "--out", default=DEFAULT_CHECKPOINT, help=f"final checkpoint (default {DEFAULT_CHECKPOINT})"
+    )
+    everything.add_argument(
+        "--run-root", default=DEFAULT_RUN_ROOT, help=f"phase run dirs (default {DEFAULT_RUN_ROOT})"
+    )
+    for phase, (steps, batch, _) in PHASE_DEFAULTS.items():
+        flag = phase.replace("-", "_")
+        everything.add_argument(f"--{phase}-steps", dest=f"{flag}_steps", type=_positive, default=steps)
+        everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
+    for phase in ("vae", "world-model", "planner", "rewarder"):
+        _add_phase_knobs(everything, phase)
+
+    plan = cli.add_command(
+        "plan",
+        "PDM-score a trained checkpoint on the test split (NAVSIM table) beside the baselines",
+        _eval_plan,
+        group="eval",
+    )
+    plan.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
+    plan.add_argument("--split", choices=("train", "val", "test"), default="test")
+    plan.add_argument("--top-k", type=_positive, nargs="+", default=[1, 3, 5, 10], help="rewarder Top-K rows")
+    plan.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="NAME=CHECKPOINT",
+        help="another checkpoint to score on the same samples (an ablation row); repeatable",
+    )
+    plan.add_argument("--no-baselines", action="store_true", help="skip the benchmark baselines")
+    plan.add_argument("--vocabulary-samples", type=_positive, default=4096)
+    plan.add_argument("--anchors-cache-dir", default="var/cache")
+    plan.add_argument("--threads", type=_positive, default=2)
+    plan.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+
+    world = cli.add_command(
+        "world-model",
+        "world model vs the renderer's true future: PSNR/SSIM per frame for expert and counterfactual "
+        "trajectories, and the motion-sensitivity analysis (plot + numbers)",
+        _eval_world_model,
+        group="eval",
+    )
+    world.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    world.add_argument("--samples", type=_positive, default=32, help="test samples (default 32)")
+    world.add_argument("--split", choices=("train", "val", "test"), default="test")
+    world.add_argument("--steps", type=_positive, default=None, help="sampling steps (default: the preset's)")
+    world.add_argument(
+        "--trajectories", type=_positive, default=6, help="trajectories per sample for motion sensitivity"
+    )
+    world.add_argument("--plot", default="runs/eval/motion_sensitivity.png", help="where the PNG goes")
+    world.add_argument("--seed", type=int, default=0)
+    world.add_argument("--threads", type=_positive, default=2)
+    world.add_argument("--json", action="store_true")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _crop(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 32x64, got {text!r}") from error
+    return height, width
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    parser.add_argument("--cache-dir", default="runs/cache", help="frame/latent caches (default runs/cache)")
+    parser.add_argument(
+        "--anchors-cache-dir", default="var/cache", help="benchmark anchors (shared with eval)"
+    )
+    parser.add_argument(
+        "--train-samples", type=_positive, default=3000, help="train split rows cached (default 3000)"
+    )
+    parser.add_argument(
+        "--future-samples",
+        type=_positive,
+        default=None,
+        help="rows whose expert/counterfactual futures are VAE-encoded for the world model (default: all)",
+    )
+    parser.add_argument("--vocabulary-samples", type=_positive, default=4096)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--no-resume", dest="resume", action="store_false", help="start over, ignoring state.pt"
+    )
+    parser.add_argument(
+        "--device", choices=("cpu", "cuda"), default=None, help="default: CUDA when available"
+    )
+    parser.add_argument(
+        "--threads", type=_positive, default=None, help="torch threads (default 2 / local replicas)"
+    )
+    parser.add_argument(
+        "--workers", type=_positive, default=2, help="processes for rendering and PDM scoring"
+    )
+    parser.add_argument("--checkpoint-every", type=_positive, default=100)
+    parser.add_argument("--log-every", type=_positive, default=10)
+    parser.add_argument("--warmup-steps", type=int, default=0)
+    parser.add_argument(
+        "--stop-after", type=_positive, default=None, help="save and stop at this step (rerun to continue)"
+    )
+    parser.add_argument("--no-progress", dest="progress", action="store_false")
+
+
+def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
+    if phase == "vae":
+        parser.add_argument("--kl-weight", type=float, default=1e-3)
+        parser.add_argument("--crop", type=_crop, default=(32, 64), help="random crop HxW (default 32x64)")
+    elif phase == "world-model":
+        parser.add_argument("--counterfactual-fraction", type=float, default=0.5)
+    elif phase == "planner":
+        parser.add_argument("--representation", choices=("inherited", "scratch"), default="inherited")
+    elif phase == "rewarder":
+        parser.add_argument(
+            "--align-weight", type=float, default=1.0, help="L_align weight (0: trajectory only)"
+        )
+
+
+def _options(args: argparse.Namespace, **overrides):
+    from model.training.curriculum import PhaseOptions
+
+    fields = PhaseOptions.__dataclass_fields__
+    values = {name: getattr(args, name) for name in fields if hasattr(args, name)}
+    values.update(overrides)
+    return PhaseOptions(**values)
+
+
+def _train_phase(phase: str):
+    def handler(args: argparse.Namespace) -> int:
+        from model.training.curriculum import run_phase, set_threads
+
+        set_threads(args.threads)
+        summary = run_phase(phase, _options(args))
+        print(json.dumps({"phase": phase, **summary}, default=str))
+        return 0
+
+    return handler
+
+
+def _train_all(args: argparse.Namespace) -> int:
+    from model.training.curriculum import CurriculumPlan, run_curriculum, set_threads
+
+    set_threads(args.threads)
+    plan = CurriculumPlan(
+        vae=(args.vae_steps, args.vae_batch, PHASE_DEFAULTS["vae"][2]),
+        world_model=(args.world_model_steps, args.world_model_batch, PHASE_DEFAULTS["world-model"][2]),
+        planner=(args.planner_steps, args.planner_batch, PHASE_DEFAULTS["planner"][2]),
+        rewarder=(args.rewarder_steps, args.rewarder_batch, PHASE_DEFAULTS["rewarder"][2]),
+    )
+    base = _options(args, out=args.out, run_dir=args.run_root)
+    results = run_curriculum(base, plan, args.out, args.run_root)
+    total = sum(r.get("wall_seconds", 0.0) for r in results.values())
+    print(json.dumps({"out": args.out, "total_seconds": total, "phases": results}, default=str))
+    return 0
+
+
+def _eval_plan(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.generate import iter_split
+    from model.evaluation.anchors import train_anchors
+    from model.evaluation.baselines import baseline_planners
+    from model.evaluation.runner import evaluate, format_table
+    from model.training.evaluate_plan import evaluate_model, gap_closed, table_rows
+    from model.worlddrive import WorldDrive
+
+    torch.set_num_threads(args.threads)
+    checkpoints = {"worlddrive": args.checkpoint}
+    for entry in args.compare:
+        name, sep, path = entry.partition("=")
+        if not sep or not name or not path:
+            print(f"--compare expects NAME=CHECKPOINT, got {entry!r}", file=sys.stderr)
+            return 2
+        checkpoints[name] = path
+    samples = list(iter_split(args.split, args.samples))
+    evaluations = []
+    for name, path in checkpoints.items():
+        model = WorldDrive.from_pretrained(path)
+        evaluations.append(evaluate_model(model, samples, tuple(args.top_k), name=name))
+    baselines = []
+    if not args.no_baselines:
+        anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        baselines = evaluate(baseline_planners(anchors), samples)
+    reports = [r for e in evaluations for r in e.reports.values()] + baselines
+    means = {r.name: r.means()["pdms"] for r in reports}
+    main = evaluations[0]
+    served = f"worlddrive: rewarder top-{WorldDrive.from_pretrained(args.checkpoint).config.topk}"
+    gap = None
+    if baselines and served in means:
+        gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
+    if args.json:
+        out = {
+            "split": args.split,
+            "samples": len(samples),
+            "checkpoints": checkpoints,
+            "rows": table_rows(reports),
+            "served_row": served,
+            "gap_closed_vs_constant_velocity": gap,
+            "seconds": {e.name: {"plan": e.plan_seconds, "score": e.score_seconds} for e in evaluations},
+        }
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+    print(format_table(reports))
+    if gap is not None:
+        print(f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert PDMS gap")
+    print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
+    return 0
+
+
+def _eval_world_model(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.training.evaluate_world_model import evaluate_world_model, format_report
+    from model.worlddrive import WorldDrive
+
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    report = evaluate_world_model(
+        model,
+        args.split,
+        args.samples,
+        steps=args.steps,
+        trajectories=args.trajectories,
+        seed=args.seed,
+        plot_path=args.plot,
+    )
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(format_report(report))
+    return 0

@@ -1,0 +1,62 @@
+"""Helpers the phases share: building/loading the model, frame conversion, freezing, saving."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.vocabulary import TrajectoryVocabulary
+from model.worlddrive import WorldDrive
+
+BENCHMARK_VOCABULARY_SOURCE = "procedural-train-kmeans"
+
+
+def frames_to_tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """uint8 (B, T, H, W, 3) -> float32 (B, T, 3, H, W) in [-1, 1] (x / 255 * 2 - 1, as prepare_frames)."""
+    tensor = frames if isinstance(frames, torch.Tensor) else torch.from_numpy(np.array(frames))
+    return tensor.permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0
+
+
+def freeze(module: nn.Module) -> nn.Module:
+    """No gradients and eval mode (BatchNorm statistics and dropout fixed)."""
+    module.requires_grad_(False)
+    module.eval()
+    return module
+
+
+def load_model(
+    init: str | Path | None, preset: str, seed: int, anchors: np.ndarray | None = None
+) -> WorldDrive:
+    """The phase's starting model: a checkpoint directory, or a fresh preset (seeded).
+
+    A fresh model gets ``anchors`` as its vocabulary when given (the benchmark's k-means anchors).
+    Training runs in fp32: bf16 autocast is switched off (it is a serving knob).
+    """
+    if init is not None:
+        model = WorldDrive.from_pretrained(init, preset=preset)
+    else:
+        model = WorldDrive.from_preset(preset, seed=seed)
+        if anchors is not None:
+            model.set_vocabulary(TrajectoryVocabulary(anchors, source=BENCHMARK_VOCABULARY_SOURCE))
+    model.set_autocast(vae=False, networks=False)
+    return model
+
+
+def check_vocabulary(model: WorldDrive, anchors: np.ndarray) -> None:
+    """Refuse a cache whose per-anchor targets were computed for another vocabulary."""
+    if model.vocabulary.anchors.shape != anchors.shape or not np.allclose(
+        model.vocabulary.anchors, anchors, atol=1e-4
+    ):
+        raise ValueError(
+            "the model's vocabulary differs from the cache's anchors: the PDM targets would not match"
+        )
+
+
+def save_model(model: WorldDrive, out: str | Path) -> Path:
+    """Write a WorldDrive checkpoint directory (``save_pretrained``)."""
+    model.eval()
+    model.save_pretrained(out)
+    return Path(out)

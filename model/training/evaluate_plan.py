@@ -1,0 +1,106 @@
+"""``worlddrive eval plan``: PDM-score a trained WorldDrive on the test split, NAVSIM-style.
+
+For every test sample the model plans once with the 16 best anchors by the planner score S
+(``WorldDrive.plan(k=16)``; rewards are computed per candidate, so the rewarder's choice among the
+first K equals planning with ``k=K``) and the PDM scorer scores all 16 candidates. Every row of the
+table is then a choice among them:
+
+- ``planner`` : the top-1 by S (planner alone);
+- ``rewarder top-K``: argmax of the Future-aware Rewarder over the first K (``K = config.topk`` is
+  what the service runs);
+- ``oracle best-of-6``: the candidate with the best true PDMS among the first 6 (privileged).
+
+The benchmark's baselines (expert, constant velocity, ...) are scored beside it on the same samples.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from model.data.sample import DrivingSample
+from model.evaluation.pdm import PDMScorer
+from model.evaluation.runner import TABLE_COLUMNS, PlannerReport
+from model.worlddrive import WorldDrive
+
+CANDIDATE_POOL = 16
+ORACLE_POOL = 6
+
+
+@dataclass
+class PlanEvaluation:
+    """Per-variant PDM rows of one model on a list of samples."""
+
+    name: str
+    reports: dict[str, PlannerReport] = field(default_factory=dict)
+    plan_seconds: float = 0.0
+    score_seconds: float = 0.0
+
+    def means(self) -> dict[str, dict[str, float]]:
+        return {key: report.means() for key, report in self.reports.items()}
+
+
+def model_inputs(model: WorldDrive, samples: list[DrivingSample]) -> tuple[torch.Tensor, torch.Tensor]:
+    """History frames at planner size (as the service prepares them) and ego-status vectors."""
+    height, width = model.planner_image_size
+    frames = torch.stack(
+        [
+            model.prepare_frames(list(s.agent_input().camera_frames(height, width)), (height, width))
+            for s in samples
+        ]
+    )
+    ego = torch.from_numpy(np.stack([s.ego_status.to_vector() for s in samples]).astype(np.float32))
+    return frames, ego
+
+
+def evaluate_model(
+    model: WorldDrive,
+    samples: list[DrivingSample],
+    top_ks: tuple[int, ...] = (1, 3, 5, 10),
+    name: str = "worlddrive",
+    batch_size: int = 16,
+    scorer: PDMScorer | None = None,
+) -> PlanEvaluation:
+    """Score the planner, rewarder top-K and oracle best-of-6 choices of ``model`` on ``samples``."""
+    scorer = scorer or PDMScorer()
+    evaluation = PlanEvaluation(name)
+    variants = ["planner", *(f"rewarder top-{k}" for k in top_ks), f"oracle best-of-{ORACLE_POOL}"]
+    for variant in variants:
+        evaluation.reports[variant] = PlannerReport(f"{name}: {variant}")
+    model.eval()
+    for start in range(0, len(samples), batch_size):
+        chunk = samples[start : start + batch_size]
+        t0 = time.perf_counter()
+        frames, ego = model_inputs(model, chunk)
+        output = model.plan(frames, ego, k=CANDIDATE_POOL)
+        evaluation.plan_seconds += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for row, sample in enumerate(chunk):
+            result = scorer.score(output.trajectories[row].double().numpy(), sample.scorer_context())
+            rewards = output.rewards[row].numpy()
+            choices = {"planner": 0}
+            for k in top_ks:
+                choices[f"rewarder top-{k}"] = int(np.argmax(rewards[:k]))
+            oracle = np.lexsort((result.progress[:ORACLE_POOL], result.pdms[:ORACLE_POOL]))[-1]
+            choices[f"oracle best-of-{ORACLE_POOL}"] = int(oracle)
+            for variant, index in choices.items():
+                evaluation.reports[variant].rows.append(result.row(index))
+        evaluation.score_seconds += time.perf_counter() - t0
+    return evaluation
+
+
+def gap_closed(pdms: float, constant_velocity: float, expert: float) -> float:
+    """Share of the PDMS gap between constant velocity and the expert that ``pdms`` closes."""
+    gap = expert - constant_velocity
+    return float("nan") if abs(gap) < 1e-12 else (pdms - constant_velocity) / gap
+
+
+def table_rows(reports: list[PlannerReport]) -> list[dict[str, float | str]]:
+    """JSON-ready rows: name plus sub-scores and PDMS as fractions."""
+    return [{"planner": r.name, **r.means()} for r in reports]
+
+
+__all__ = ["TABLE_COLUMNS", "PlanEvaluation", "evaluate_model", "gap_closed", "model_inputs", "table_rows"]

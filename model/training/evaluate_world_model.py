@@ -1,0 +1,246 @@
+"""``worlddrive eval world-model``: does the world model follow the trajectory it is given?
+
+On test samples, for the expert trajectory and for a counterfactual one (a vocabulary anchor at
+least 3 m (24-d L2) from the expert, drawn per sample as in the training cache), the model
+generates the 9 future frames (``WorldDrive.simulate``) and we compare them with the renderer's
+TRUE future along each trajectory, per future frame:
+
+- PSNR and SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, per RGB channel, averaged);
+- for the counterfactual, also against the EXPERT's true future: a model that follows the
+  trajectory scores clearly higher against its own true future;
+- the VAE round trip of the true expert future (encode -> decode), the ceiling any generation can
+  reach through this VAE.
+
+Motion sensitivity (the paper's analysis): for each sample, ``trajectories`` plans (expert plus
+random anchors) generate future latents from the same noise; for every pair we record the cosine
+similarity of the generated latents and the geometric distance between the trajectories (mean
+xy distance over the 8 poses). A model that uses the trajectory shows similarity falling with
+distance: we report Pearson and Spearman correlations, binned means and a PNG scatter plot.
+FID / FVD are not computed (the offline Inception / I3D weights were not wired up this session).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.training.frame_cache import counterfactual_anchor
+from model.worlddrive import WorldDrive
+
+SSIM_C1 = (0.01 * 255) ** 2
+SSIM_C2 = (0.03 * 255) ** 2
+DISTANCE_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 40.0, 1e9)
+
+
+def psnr(generated: np.ndarray, reference: np.ndarray) -> float:
+    """PSNR in dB of two uint8 images (peak 255)."""
+    mse = np.mean((generated.astype(np.float64) - reference.astype(np.float64)) ** 2)
+    return float("inf") if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
+
+
+def ssim(generated: np.ndarray, reference: np.ndarray) -> float:
+    """Mean SSIM of two uint8 RGB images (H, W, 3), Gaussian 11x11 window, sigma 1.5."""
+    import cv2
+
+    x = generated.astype(np.float64)
+    y = reference.astype(np.float64)
+
+    def blur(image: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(image, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT)
+
+    mu_x, mu_y = blur(x), blur(y)
+    var_x = blur(x * x) - mu_x**2
+    var_y = blur(y * y) - mu_y**2
+    cov = blur(x * y) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)
+    denominator = (mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2)
+    return float(np.mean(numerator / denominator))
+
+
+def trajectory_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean xy distance (m) between the 8 poses of two trajectories."""
+    return float(np.mean(np.linalg.norm(a[:, :2] - b[:, :2], axis=1)))
+
+
+def _per_frame(generated: np.ndarray, reference: np.ndarray) -> dict[str, list[float]]:
+    """PSNR/SSIM per future frame, averaged over the batch: (B, 9, H, W, 3) each."""
+    pairs = list(zip(generated, reference, strict=True))
+    frames = range(generated.shape[1])
+    return {
+        "psnr": [float(np.mean([psnr(g[f], r[f]) for g, r in pairs])) for f in frames],
+        "ssim": [float(np.mean([ssim(g[f], r[f]) for g, r in pairs])) for f in frames],
+    }
+
+
+def _rankdata(values: np.ndarray) -> np.ndarray:
+    order = np.argsort(values, kind="stable")
+    ranks = np.empty(len(values))
+    ranks[order] = np.arange(len(values))
+    return ranks
+
+
+def evaluate_world_model(
+    model: WorldDrive,
+    split: str = "test",
+    count: int = 32,
+    steps: int | None = None,
+    trajectories: int = 6,
+    seed: int = 0,
+    plot_path: str | Path | None = None,
+    batch_size: int = 8,
+) -> dict:
+    """The report described in the module docstring, as a JSON-ready dict."""
+    from model.data.generate import iter_split, split_seed
+
+    model.eval()
+    height, width = model.world_model_image_size
+    anchors = model.vocabulary.anchors.astype(np.float64)
+    steps = model.default_simulation_steps if steps is None else steps
+    samples = list(iter_split(split, count))
+    rng = np.random.default_rng([seed, 11])
+    generated = {"expert": [], "counterfactual": []}
+    truth = {"expert": [], "counterfactual": []}
+    reconstructed = []
+    pairs_cos, pairs_dist = [], []
+    for start in range(0, len(samples), batch_size):
+        chunk = samples[start : start + batch_size]
+        frames = torch.stack(
+            [model.prepare_frames(list(s.history_frames(height, width)), (height, width)) for s in chunk]
+        )
+        expert = np.stack([s.expert_trajectory for s in chunk])
+        cf = np.stack(
+            [
+                anchors[counterfactual_anchor(s.expert_trajectory, anchors, split_seed(split, s.index))]
+                for s in chunk
+            ]
+        )
+        seeds = [seed * 1000 + start + i for i in range(len(chunk))]
+        for name, plans in (("expert", expert), ("counterfactual", cf)):
+            video = model.simulate(frames, torch.from_numpy(plans).float(), steps=steps, seed=seeds)
+            generated[name].append(video.numpy())
+            views = [s.future_frames(height, width, p) for s, p in zip(chunk, plans, strict=True)]
+            truth[name].append(np.stack(views))
+        with torch.inference_mode():
+            true_expert = torch.from_numpy(truth["expert"][-1]).permute(0, 1, 4, 2, 3).float() * (2 / 255) - 1
+            round_trip = model.vae.decode(model.vae.encode_video(true_expert.to(model.device)))
+        reconstructed.append(
+            ((round_trip + 1) * 127.5)
+            .round()
+            .clamp(0, 255)
+            .to(torch.uint8)
+            .permute(0, 1, 3, 4, 2)
+            .cpu()
+            .numpy()
+        )
+        # Motion sensitivity: the same noise, several trajectories per sample.
+        for row, sample in enumerate(chunk):
+            others = anchors[rng.choice(len(anchors), size=trajectories - 1, replace=False)]
+            plans = np.concatenate([sample.expert_trajectory[None], others])
+            latents = model.generate_latents(
+                frames[row : row + 1].expand(len(plans), -1, -1, -1, -1).to(model.device),
+                torch.from_numpy(plans).float().to(model.device),
+                steps,
+                seed=[seeds[row]] * len(plans),
+            )
+            flat = latents.reshape(len(plans), -1).float()
+            flat = torch.nn.functional.normalize(flat, dim=1)
+            cosine = (flat @ flat.T).cpu().numpy()
+            for i in range(len(plans)):
+                for j in range(i + 1, len(plans)):
+                    pairs_cos.append(float(cosine[i, j]))
+                    pairs_dist.append(trajectory_distance(plans[i], plans[j]))
+    gen = {name: np.concatenate(v) for name, v in generated.items()}
+    true = {name: np.concatenate(v) for name, v in truth.items()}
+    report = {
+        "split": split,
+        "samples": len(samples),
+        "steps": steps,
+        "frames_size": [height, width],
+        "expert_vs_true_expert": _per_frame(gen["expert"], true["expert"]),
+        "counterfactual_vs_true_counterfactual": _per_frame(gen["counterfactual"], true["counterfactual"]),
+        "counterfactual_vs_true_expert": _per_frame(gen["counterfactual"], true["expert"]),
+        "vae_round_trip_expert": _per_frame(np.concatenate(reconstructed), true["expert"]),
+        "fid_fvd": "not computed this session",
+    }
+    for key in list(report):
+        if isinstance(report[key], dict) and "psnr" in report[key]:
+            report[key]["mean_psnr"] = float(np.mean(report[key]["psnr"]))
+            report[key]["mean_ssim"] = float(np.mean(report[key]["ssim"]))
+    cos = np.asarray(pairs_cos)
+    dist = np.asarray(pairs_dist)
+    bins = []
+    for low, high in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:], strict=True):
+        mask = (dist >= low) & (dist < high)
+        if mask.any():
+            bins.append(
+                {
+                    "distance_m": [low, high if high < 1e8 else None],
+                    "pairs": int(mask.sum()),
+                    "mean_cosine": float(cos[mask].mean()),
+                }
+            )
+    report["motion_sensitivity"] = {
+        "pairs": len(cos),
+        "trajectories_per_sample": trajectories,
+        "pearson": float(np.corrcoef(dist, cos)[0, 1]) if len(cos) > 2 else None,
+        "spearman": float(np.corrcoef(_rankdata(dist), _rankdata(cos))[0, 1]) if len(cos) > 2 else None,
+        "bins": bins,
+        "plot": None,
+    }
+    if plot_path is not None and len(cos):
+        report["motion_sensitivity"]["plot"] = str(_plot(dist, cos, Path(plot_path)))
+    return report
+
+
+def _plot(distances: np.ndarray, cosines: np.ndarray, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure, axis = plt.subplots(figsize=(6, 4), dpi=100)
+    axis.scatter(distances, cosines, s=6, alpha=0.4)
+    axis.set_xlabel("trajectory distance (mean xy, m)")
+    axis.set_ylabel("cosine similarity of generated latents")
+    axis.set_title("TA-DWM motion sensitivity")
+    axis.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def format_report(report: dict) -> str:
+    """A plain-text table of the report."""
+    lines = [
+        f"World model on {report['samples']} {report['split']} samples, {report['steps']} sampling steps, "
+        f"{report['frames_size'][0]}x{report['frames_size'][1]} frames",
+        f"{'comparison':<40}{'PSNR dB':>9}{'SSIM':>7}   per frame PSNR (0.5 .. 4.5 s)",
+    ]
+    for key in (
+        "expert_vs_true_expert",
+        "counterfactual_vs_true_counterfactual",
+        "counterfactual_vs_true_expert",
+        "vae_round_trip_expert",
+    ):
+        row = report[key]
+        frames = " ".join(f"{value:.1f}" for value in row["psnr"])
+        lines.append(f"{key:<40}{row['mean_psnr']:>9.2f}{row['mean_ssim']:>7.3f}   {frames}")
+    motion = report["motion_sensitivity"]
+    lines.append(
+        f"motion sensitivity: {motion['pairs']} pairs, Pearson(distance, cosine) = {motion['pearson']:.3f}, "
+        f"Spearman = {motion['spearman']:.3f}"
+    )
+    for b in motion["bins"]:
+        high = "inf" if b["distance_m"][1] is None else f"{b['distance_m'][1]:g}"
+        lines.append(
+            f"  distance {b['distance_m'][0]:g}-{high} m: {b['pairs']} pairs, "
+            f"mean cosine {b['mean_cosine']:.4f}"
+        )
+    if motion["plot"]:
+        lines.append(f"plot: {motion['plot']}")
+    lines.append("FID / FVD: not computed this session")
+    return "\n".join(lines)

@@ -1,0 +1,196 @@
+"""Phase 3: the Future-aware Rewarder (paper 3.4; supplementary 'Future-aware Rewarder').
+
+Candidates come from the frozen planner: its top-16 anchors by the score S, as anchor + predicted
+offset, each PDM-scored against the true scene. Seven are kept per row: the top-1, the 3
+lowest-PDMS and 3 drawn at random from the rest. Targets: true PDMS (the Bradley-Terry oracle,
+L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
+(time-averaged; all candidates of a row share one noise draw, reference 1.11). Both are computed
+once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
+Loss = L_reward + ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with
+``align_weight`` 0 the rewarder learns from trajectory features alone (an ablation row).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.planner import select_top_k
+from model.rewarder import alignment_loss, reward_loss
+from model.training.frame_cache import FrameCache
+from model.training.latent_cache import LatentCache
+from model.training.trainer import Objective
+from model.types import NUM_POSES
+from model.worlddrive import WorldDrive
+
+POOL_SIZE = 16  # top-16 by S
+NUM_LOW = 3
+NUM_RANDOM = 3
+NUM_CANDIDATES = 1 + NUM_LOW + NUM_RANDOM
+CANDIDATE_FILES = ("anchors", "offsets", "pdms", "targets")
+
+
+def choose_candidates(pdms: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Indices into a row's score-ordered pool: [0 (top-1), 3 lowest PDMS of the rest, 3 random others]."""
+    rest = np.arange(1, len(pdms))
+    low = rest[np.argsort(pdms[rest], kind="stable")[:NUM_LOW]]
+    others = np.setdiff1d(rest, low)
+    chosen = rng.choice(others, size=NUM_RANDOM, replace=False)
+    return np.concatenate([[0], low, chosen])
+
+
+_SCORER_STATE: dict = {}
+
+
+def _init_scorer(split: str) -> None:
+    torch.set_num_threads(1)
+    _SCORER_STATE["split"] = split
+
+
+def _score_pool(job: tuple[int, np.ndarray]) -> np.ndarray:
+    from model.data.generate import make_sample
+    from model.evaluation.pdm import PDMScorer
+
+    index, trajectories = job
+    sample = make_sample(_SCORER_STATE["split"], index)
+    return PDMScorer().score(trajectories.astype(np.float64), sample.scorer_context()).pdms.astype(np.float32)
+
+
+@torch.no_grad()
+def prepare_candidates(
+    model: WorldDrive,
+    latents: LatentCache,
+    frames: FrameCache,
+    out_dir: str | Path,
+    count: int | None = None,
+    seed: int = 0,
+    batch_size: int = 32,
+    workers: int = 2,
+    progress: bool = True,
+) -> Path:
+    """Write the rewarder's candidates and targets for rows ``0 .. count-1`` into ``out_dir``."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    count = len(latents) if count is None else min(count, len(latents))
+    meta_path = out / "candidates.json"
+    if meta_path.is_file() and json.loads(meta_path.read_text()).get("count") == count:
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    latent_shape = latents.history.shape[2:]
+    result = {
+        "anchors": np.zeros((count, NUM_CANDIDATES, NUM_POSES, 3), np.float32),
+        "offsets": np.zeros((count, NUM_CANDIDATES, NUM_POSES, 3), np.float32),
+        "pdms": np.zeros((count, NUM_CANDIDATES), np.float32),
+        "targets": np.zeros((count, NUM_CANDIDATES, *latent_shape), np.float32),
+    }
+    context = multiprocessing.get_context("spawn")
+    pool = context.Pool(workers, _init_scorer, (frames.spec.split,)) if workers > 1 else None
+    if pool is None:
+        _init_scorer(frames.spec.split)
+    bar = tqdm(total=count, desc="rewarder candidates", disable=not progress)
+    try:
+        for start in range(0, count, batch_size):
+            rows = np.arange(start, min(start + batch_size, count))
+            history = torch.from_numpy(np.stack([latents.history[i] for i in rows])).to(model.device)
+            ego = torch.from_numpy(np.stack([frames.ego[i] for i in rows])).to(model.device)
+            adapted = model.adapter(history)
+            top = select_top_k(model.planner(adapted, ego), model.anchors, POOL_SIZE)
+            trajectories = top.trajectories.cpu().numpy()
+            jobs = [(int(i), trajectories[j]) for j, i in enumerate(rows)]
+            pool_pdms = (
+                pool.map(_score_pool, jobs) if pool is not None else [_score_pool(job) for job in jobs]
+            )
+            rngs = [np.random.default_rng([seed, int(i)]) for i in rows]
+            chosen = np.stack([choose_candidates(p, r) for p, r in zip(pool_pdms, rngs, strict=True)])
+            pick = torch.from_numpy(chosen).to(model.device)
+            gather = pick[..., None, None].expand(-1, -1, NUM_POSES, 3)
+            anchors = torch.gather(top.anchors, 1, gather)
+            offsets = torch.gather(top.offsets, 1, gather)
+            targets = world_model_targets(
+                model, adapted, anchors + offsets, [seed * 100_003 + int(i) for i in rows]
+            )
+            result["anchors"][rows] = anchors.cpu().numpy()
+            result["offsets"][rows] = offsets.cpu().numpy()
+            result["pdms"][rows] = np.stack([p[c] for p, c in zip(pool_pdms, chosen, strict=True)])
+            result["targets"][rows] = targets.cpu().numpy()
+            bar.update(len(rows))
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    for name, array in result.items():
+        np.save(out / f"{name}.npy", array)
+    meta_path.write_text(json.dumps({"count": count, "seed": seed, "frames": frames.root.name}))
+    return out
+
+
+def world_model_targets(
+    model: WorldDrive, adapted: torch.Tensor, candidates: torch.Tensor, seeds: list[int]
+) -> torch.Tensor:
+    """The frozen TA-DiT's one-step future latents per candidate, averaged over the 3 future frames.
+
+    adapted (B, 2, 16, h, w); candidates (B, K, 8, 3) -> (B, K, 16, h, w); row b's candidates share
+    the noise of ``seeds[b]`` (as ``WorldDrive.world_model_targets``, from cached latents).
+    """
+    batch, num_candidates = candidates.shape[:2]
+    repeated = adapted.repeat_interleave(num_candidates, dim=0)
+    tokens = model.trajectory_tokens(candidates.reshape(batch * num_candidates, NUM_POSES, 3))
+    row_seeds = [s for s in seeds for _ in range(num_candidates)]
+    future = model.world_model.generate(repeated, tokens, steps=1, seed=row_seeds)
+    return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
+
+
+class RewarderObjective(Objective):
+    """L_reward + align_weight x L_align on the prepared candidates, planner and encoders frozen."""
+
+    def __init__(
+        self, model: WorldDrive, latents: LatentCache, candidates_dir: str | Path, align_weight: float = 1.0
+    ) -> None:
+        super().__init__()
+        self.rewarder = model.rewarder
+        self.planner = model.planner
+        self.adapter = model.adapter
+        for module in (self.planner, self.adapter):
+            module.requires_grad_(False)
+        self.latents = latents
+        root = Path(candidates_dir)
+        self.candidates = {name: np.load(root / f"{name}.npy", mmap_mode="r") for name in CANDIDATE_FILES}
+        self.align_weight = align_weight
+        self.dataset_size = len(self.candidates["pdms"])
+
+    def on_train_start(self) -> None:
+        self.planner.eval()
+        self.adapter.eval()
+
+    def make_batch(self, indices: np.ndarray, step: int) -> dict[str, torch.Tensor]:
+        batch = {
+            name: torch.from_numpy(np.stack([array[i] for i in indices]))
+            for name, array in self.candidates.items()
+        }
+        batch["history"] = torch.from_numpy(np.stack([self.latents.history[i] for i in indices]))
+        return batch
+
+    def forward(self, batch, generator):
+        with torch.no_grad():
+            visual = self.planner.visual_tokens(self.adapter(batch["history"].float()))
+            tokens = self.planner.trajectory_encoder.encode_candidates(batch["anchors"], batch["offsets"])
+        output = self.rewarder(visual, tokens)
+        rank = reward_loss(output.rewards, batch["pdms"])
+        align = alignment_loss(output.future_latents, batch["targets"])
+        loss = rank + self.align_weight * align
+        agreement = _pair_accuracy(output.rewards.detach(), batch["pdms"])
+        return loss, {"reward": rank, "align": align, "pair_accuracy": agreement}
+
+
+def _pair_accuracy(rewards: torch.Tensor, pdms: torch.Tensor) -> torch.Tensor:
+    """Share of strictly ordered PDMS pairs the rewards order the same way."""
+    better = (pdms[:, :, None] - pdms[:, None, :]) > 0.0005
+    agree = (rewards[:, :, None] > rewards[:, None, :]) & better
+    return agree.sum() / better.sum().clamp_min(1)

@@ -1,0 +1,70 @@
+"""The four phases on tiny data: each trains what it should and leaves the rest alone."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from model.training.curriculum import run_phase
+from model.training.trainer import STATE_FILE
+from model.worlddrive import WorldDrive
+
+
+def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def _equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_each_phase_trains_its_parts_and_freezes_the_rest(workspace):
+    fresh = WorldDrive.from_preset("cpu", seed=0)
+    vae, world, planner, final = (
+        WorldDrive.from_pretrained(workspace.checkpoints[p])
+        for p in ("vae", "world-model", "planner", "rewarder")
+    )
+    # Phase 0 changed the VAE only.
+    assert not _equal(_state(vae.vae), _state(fresh.vae))
+    assert _equal(_state(vae.world_model), _state(fresh.world_model))
+    # Phase 1 trained adapter, trajectory encoder and DiT on the frozen VAE.
+    assert _equal(_state(world.vae), _state(vae.vae))
+    for name in ("adapter", "trajectory_encoder", "world_model"):
+        assert not _equal(_state(getattr(world, name)), _state(getattr(vae, name))), name
+    # Phase 2: planner trained; its inherited parts equal the world model's and stayed frozen.
+    assert _equal(_state(planner.planner.trajectory_encoder), _state(world.trajectory_encoder))
+    assert _equal(_state(planner.planner.wm_proj), _state(world.world_model.patch_proj))
+    assert _equal(_state(planner.adapter), _state(world.adapter))
+    assert not _equal(_state(planner.planner.decoder), _state(world.planner.decoder))
+    # Phase 3: only the rewarder moved.
+    assert _equal(_state(final.planner), _state(planner.planner))
+    assert _equal(_state(final.world_model), _state(planner.world_model))
+    assert not _equal(_state(final.rewarder), _state(planner.rewarder))
+    # Every phase logged every step.
+    for phase in ("vae", "world-model", "planner", "rewarder"):
+        with (workspace.root / "runs" / phase / "metrics.csv").open() as handle:
+            rows = list(csv.DictReader(handle))
+        assert [int(r["step"]) for r in rows] == list(range(1, workspace.summaries[phase]["steps"] + 1))
+        assert all(np.isfinite(float(r["loss"])) for r in rows)
+
+
+def test_interrupted_run_resumes_to_the_same_weights(workspace, tmp_path):
+    base = replace(workspace.options, init=str(workspace.checkpoints["world-model"]), steps=4, batch_size=3)
+    straight = replace(base, out=str(tmp_path / "straight"), run_dir=str(tmp_path / "run_straight"))
+    run_phase("planner", straight)
+    resumed = replace(
+        base, out=str(tmp_path / "resumed"), run_dir=str(tmp_path / "run_resumed"), stop_after=2
+    )
+    first = run_phase("planner", resumed)
+    assert first["reached"] == 2 and (tmp_path / "run_resumed" / STATE_FILE).is_file()
+    second = run_phase("planner", replace(resumed, stop_after=None))
+    assert second["resumed_from"] == 2
+    a = WorldDrive.from_pretrained(tmp_path / "straight").planner.state_dict()
+    b = WorldDrive.from_pretrained(tmp_path / "resumed").planner.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
+    with (tmp_path / "run_resumed" / "metrics.csv").open() as handle:
+        assert [int(r["step"]) for r in csv.DictReader(handle)] == [1, 2, 3, 4]

@@ -1,0 +1,96 @@
+"""Batch sharding, candidate choice, image metrics, the evaluations and the CLI on tiny inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.data.generate import iter_split
+from model.training.distributed import DistributedContext
+from model.training.evaluate_plan import evaluate_model, gap_closed
+from model.training.evaluate_world_model import evaluate_world_model, psnr, ssim
+from model.training.rewarder_phase import NUM_CANDIDATES, choose_candidates
+from model.training.trainer import batch_indices
+from model.worlddrive import WorldDrive
+
+
+def _context(rank: int, world: int) -> DistributedContext:
+    import torch
+
+    return DistributedContext(rank, world, rank, torch.device("cpu"))
+
+
+def test_replicas_draw_disjoint_rows_covering_each_epoch():
+    size, batch = 12, 3  # 2 replicas x 3 rows: an epoch is 2 steps
+    seen = []
+    for step in range(4):
+        rows = [batch_indices(size, step, batch, _context(r, 2), seed=3) for r in range(2)]
+        assert not set(rows[0]) & set(rows[1])
+        seen += [*rows[0], *rows[1]]
+    assert sorted(seen[:12]) == list(range(12)) and sorted(seen[12:]) == list(range(12))
+    assert seen[:12] != seen[12:]  # a new permutation each epoch
+    again = batch_indices(size, 4, batch, _context(1, 2), seed=3)
+    assert list(again) == list(batch_indices(size, 4, batch, _context(1, 2), seed=3))
+
+
+def test_candidates_are_top1_three_lowest_and_three_others():
+    pdms = np.array([0.9, 0.1, 0.95, 0.2, 0.8, 0.3, 0.7, 0.6, 0.99, 0.5, 0.4, 0.65, 0.85, 0.75, 0.55, 0.45])
+    chosen = choose_candidates(pdms, np.random.default_rng(0))
+    assert len(chosen) == NUM_CANDIDATES == len(set(chosen))
+    assert chosen[0] == 0
+    assert set(chosen[1:4]) == {1, 3, 5}
+    assert not set(chosen[4:]) & {0, 1, 3, 5}
+
+
+def test_image_metrics():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    noisy = np.clip(image.astype(int) + rng.integers(-20, 21, image.shape), 0, 255).astype(np.uint8)
+    assert psnr(image, image) == float("inf")
+    assert ssim(image, image) == pytest.approx(1.0)
+    assert 15 < psnr(noisy, image) < 30
+    assert ssim(noisy, image) < ssim(image, image)
+    assert gap_closed(0.9, 0.8, 1.0) == pytest.approx(0.5)
+
+
+def test_plan_evaluation_rows_are_consistent(workspace):
+    model = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])
+    samples = list(iter_split("test", 3))
+    evaluation = evaluate_model(model, samples, top_ks=(1, 5))
+    reports = evaluation.reports
+    assert set(reports) == {"planner", "rewarder top-1", "rewarder top-5", "oracle best-of-6"}
+    for report in reports.values():
+        assert len(report.rows) == 3
+    pdms = {name: np.array([row["pdms"] for row in report.rows]) for name, report in reports.items()}
+    assert np.array_equal(pdms["planner"], pdms["rewarder top-1"])  # top-1 by S is the planner's plan
+    assert (pdms["oracle best-of-6"] >= pdms["planner"]).all()
+    assert (pdms["oracle best-of-6"] >= pdms["rewarder top-5"]).all()
+
+
+def test_world_model_evaluation_report(workspace, tmp_path):
+    model = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])
+    report = evaluate_world_model(model, "test", 1, steps=1, trajectories=3, plot_path=tmp_path / "m.png")
+    for key in (
+        "expert_vs_true_expert",
+        "counterfactual_vs_true_counterfactual",
+        "counterfactual_vs_true_expert",
+    ):
+        assert len(report[key]["psnr"]) == 9 and np.isfinite(report[key]["mean_psnr"])
+        assert 0 < report[key]["mean_ssim"] <= 1
+    assert report["motion_sensitivity"]["pairs"] == 3
+    assert (tmp_path / "m.png").stat().st_size > 1000
+
+
+def test_cli_registers_train_and_eval_commands(capsys):
+    from worlddrive.cli import build_cli
+
+    parser = build_cli().parser
+    args = parser.parse_args(
+        ["train", "planner", "--out", "o", "--run-dir", "r", "--representation", "scratch"]
+    )
+    assert args.representation == "scratch" and args.steps > 0
+    args = parser.parse_args(["eval", "plan", "--samples", "5", "--json", "--compare", "a=b"])
+    assert args.samples == 5 and args.compare == ["a=b"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "vae", "--out", "o", "--run-dir", "r", "--crop", "bad"])
+    assert "HxW" in capsys.readouterr().err
