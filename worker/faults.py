@@ -160,7 +160,8 @@ def _trials(
         pool.kill(victim.worker_id)
         if queue.get(victim.id).status is JobStatus.RUNNING:
             killed_mid_job += 1
-        pool.spawn()
+        if trial < trials - 1:  # a restarted worker for the next trials; the survivor reclaims meanwhile
+            pool.wait_ready(pool.spawn())
 
         def all_terminal(ids=ids):
             return all(queue.get(job_id).status.terminal for job_id in ids)

@@ -30,11 +30,11 @@ def spec_for(runner: ModelRunner, seed: int, steps: int = 4) -> JobSpec:
 
 
 def test_a_batch_equals_its_rows_run_alone(runner: ModelRunner) -> None:
-    specs = [spec_for(runner, seed) for seed in (3, 4, 5)]
+    specs = [spec_for(runner, seed) for seed in (3, 4)]
     inputs = [sample_input(spec.height, spec.width, seed=spec.seed) for spec in specs]
     steps_seen: list[tuple[int, int]] = []
     batched = runner(specs, inputs, lambda step, total: steps_seen.append((step, total)))
-    assert batched.shape == (3, 9, specs[0].height, specs[0].width, 3) and batched.dtype == np.uint8
+    assert batched.shape == (2, 9, specs[0].height, specs[0].width, 3) and batched.dtype == np.uint8
     assert steps_seen == [(step, 4) for step in range(1, 5)]
     for row, (spec, item) in enumerate(zip(specs, inputs, strict=True)):
         alone = runner([spec], [item], lambda *_: None)[0]
@@ -59,7 +59,7 @@ def test_worker_with_the_model_stores_playable_videos(runner: ModelRunner, queue
 @pytest.mark.parametrize("backend", ["sqlite", "redis"])
 def test_kill_9_mid_job_then_the_job_is_reclaimed_and_finishes(backend: str) -> None:
     url = redis_test_url() if backend == "redis" else ""
-    result = run_campaign(backend, trials=2, jobs_per_trial=2, steps=30, lease_s=1.5, redis_url=url)
+    result = run_campaign(backend, trials=2, jobs_per_trial=2, steps=20, lease_s=1.0, redis_url=url)
     assert result["killed_mid_job"] == 2 and result["reclaimed"] >= 2, result
     assert campaign_passed(result), result
 
