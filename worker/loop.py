@@ -23,6 +23,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from worker.jobs import ErrorCode, JobSpec, Lease, SimulationInput
 from worker.queue import JobQueue, QueueUnavailableError
 from worker.runner import BatchRunner
@@ -277,7 +279,15 @@ class SimulationWorker:
             len(report.succeeded),
         )
 
-    def _store(self, rows, specs, videos, batch: _ActiveBatch, report: BatchReport) -> None:
+    def _store(
+        self,
+        rows: Sequence[Lease],
+        specs: Sequence[JobSpec],
+        videos: np.ndarray,
+        batch: _ActiveBatch,
+        report: BatchReport,
+    ) -> None:
+        """Encode each row that is still ours and complete its job with its lease."""
         encode_began = time.monotonic()
         for lease, spec, video in zip(rows, specs, videos, strict=True):
             if not batch.holds(lease.job_id):

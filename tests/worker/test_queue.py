@@ -308,3 +308,41 @@ def test_open_queue_picks_the_backend(tmp_path) -> None:
     assert isinstance(open_queue("redis://127.0.0.1:6379/15", tmp_path), RedisJobQueue)
     with pytest.raises(ValueError, match="unsupported queue URL"):
         open_queue("amqp://x", tmp_path)
+
+
+def test_every_observed_transition_is_in_the_table(make_queue) -> None:
+    from worker.jobs import TRANSITIONS, can_transition
+
+    queue = make_queue(lease_s=0.2, retention_s=0.3)
+    job_id = submit(queue)
+    seen = [queue.get(job_id).status]
+
+    def record() -> None:
+        status = queue.get(job_id).status
+        assert can_transition(seen[-1], status) or status is seen[-1], f"{seen[-1]} -> {status}"
+        seen.append(status)
+
+    (lease,) = queue.claim("w1", "cpu", 1)
+    record()
+    queue.release(lease)
+    record()
+    queue.claim("w1", "cpu", 1)
+    record()
+    time.sleep(0.3)
+    (lease,) = queue.claim("w2", "cpu", 1)  # reclaimed: running -> running
+    record()
+    queue.fail(lease, "runner_error", "boom", retry=True)
+    record()
+    (lease,) = queue.claim("w2", "cpu", 1)
+    record()
+    queue.complete(lease, b"v")
+    record()
+    time.sleep(0.4)
+    queue.purge_expired()
+    record()
+    assert [status.value for status in seen] == [
+        "queued", "running", "queued", "running", "running", "queued", "running", "succeeded", "expired"
+    ]  # fmt: skip
+    assert all(
+        not TRANSITIONS[status] for status in (JobStatus.FAILED, JobStatus.CANCELED, JobStatus.EXPIRED)
+    )
