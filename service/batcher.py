@@ -245,7 +245,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             return REJECT_NOT_ACCEPTING, "not accepting requests (starting or draining)"
         if len(self._queue) >= self.max_queue_size:
             return REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
-        finish = self._predicted_finish(now, len(self._queue))
+        finish = self._predicted_finish(now, len(self._queue), deadline)
         idle = not self._queue and not self._in_flight
         if finish > deadline and (not idle or now >= deadline):
             return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
@@ -265,7 +265,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         with self._cond:
             code, reason = self._refusal(now, deadline)
             if not code:
-                item.probe = self._predicted_finish(now, len(self._queue)) > deadline
+                item.probe = self._predicted_finish(now, len(self._queue), deadline) > deadline
                 self._queue.append(item)
                 depth = len(self._queue)
                 self._cond.notify()
@@ -282,14 +282,14 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
                 item.future.cancel()
             raise
 
-    def _predicted_finish(self, now: float, position: int) -> float:
+    def _predicted_finish(self, now: float, position: int, deadline: float) -> float:
+        # Batches ahead are as large as still fits before the deadline (as _next_batch forms them).
         start = max(now, self._busy_until)
-        full_batches_ahead, rest = divmod(position, self.max_batch_size)
-        return (
-            start
-            + full_batches_ahead * self.cost.estimate(self.max_batch_size)
-            + self.cost.estimate(rest + 1)
-        )
+        size = self.max_batch_size
+        while size > 1 and self.cost.estimate(size) > deadline - start:
+            size -= 1
+        full_batches_ahead, rest = divmod(position, size)
+        return start + full_batches_ahead * self.cost.estimate(size) + self.cost.estimate(rest + 1)
 
     # ----------------------------------------------------------------- warm-up
     def calibrate(self, make_payload: Callable[[int], PayloadT], repeats: int = 3) -> dict[int, float]:
@@ -337,19 +337,28 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
                     break
                 self._cond.wait(remaining)
             now = time.monotonic()
-            planned = min(len(self._queue), self.max_batch_size)
-            expected_end = now + self.cost.estimate(planned)
-            batch: list[_Pending[PayloadT, ResultT]] = []
+            # Up to max_batch_size live requests, oldest first; drop those whose client left and
+            # shed those that could not finish in time even alone.
+            live: list[_Pending[PayloadT, ResultT]] = []
             dropped: list[tuple[_Pending[PayloadT, ResultT], str]] = []
-            while self._queue and len(batch) < self.max_batch_size:
+            while self._queue and len(live) < self.max_batch_size:
                 item = self._queue.popleft()
                 if item.future.cancelled():
                     dropped.append((item, "cancelled"))
-                elif now > item.deadline or (expected_end > item.deadline and not item.probe):
+                elif now > item.deadline or (now + self.cost.estimate(1) > item.deadline and not item.probe):
                     dropped.append((item, REJECT_EXPIRED))
                 else:
-                    item.launched_at = now
-                    batch.append(item)
+                    live.append(item)
+            # The largest batch that every member can still finish in; the rest wait for the next one.
+            size = len(live)
+            while size > 1 and now + self.cost.estimate(size) > min(
+                (item.deadline for item in live[:size] if not item.probe), default=math.inf
+            ):
+                size -= 1
+            batch = live[:size]
+            self._queue.extendleft(reversed(live[size:]))
+            for item in batch:
+                item.launched_at = now
             if batch:
                 self._in_flight = len(batch)
                 self._busy_until = now + self.cost.estimate(len(batch))

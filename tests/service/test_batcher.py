@@ -306,3 +306,28 @@ def test_cost_model_uses_the_median_of_a_few_warm_up_runs():
     for seconds in (0.010, 0.500, 0.012):  # one warm-up run hit a busy moment of the machine
         cost.observe(2, seconds)
     assert cost.estimate(2) == pytest.approx(0.012)
+
+
+@pytest.mark.asyncio
+async def test_batches_shrink_to_what_still_meets_the_deadlines():
+    cost = BatchCostModel()
+    for size, seconds in ((1, 0.01), (2, 0.02), (4, 1.0)):  # a batch of 4 would take a second
+        cost.observe(size, seconds)
+    fn = Recorder()
+    fn.release.clear()
+    observer = Observer()
+    batcher = make(fn, cost_model=cost, max_batch_size=4, observer=observer)
+    try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await asyncio.to_thread(fn.entered.wait, 5)
+        deadline = time.monotonic() + 0.5
+        waiting = [asyncio.ensure_future(batcher.submit(p, deadline)) for p in (2, 3, 4, 5)]
+        await wait_until(lambda: batcher.queue_depth == 4)
+        fn.release.set()
+        await blocker
+        values = [value for value, _ in await asyncio.gather(*waiting)]
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert values == pytest.approx([fn.expected(p) for p in (2, 3, 4, 5)])
+    assert fn.batches == [[1], [2, 3], [4, 5]] and observer.rejected == []  # none shed, none too slow
