@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test lint format bench clean
+.PHONY: install run test lint format bench clean browser
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,9 +25,21 @@ install: $(STAMP)
 run: install
 	$(BIN)/worlddrive serve --host $(HOST) --port $(PORT)
 
-test: install
+test: install browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+# Headless Chromium for tests/web/test_browser.py: Debian's chromium + chromium-driver, installed when
+# missing and we are root (a fresh Debian machine or container); otherwise the test says how and skips.
+browser:
+	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+	      chromium chromium-driver; \
+	  else \
+	    echo "chromium/chromedriver missing: apt-get install chromium chromium-driver (browser test skips)"; \
+	  fi; \
+	fi
 
 lint: install
 	$(BIN)/ruff check .
