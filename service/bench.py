@@ -155,8 +155,6 @@ class CapacitySearch:
             self.failed = rate
         if len(self.levels) >= self.options.search_steps:
             self.rate = None
-        elif not ok and (summary["ok_ms"]["p50"] or 0.0) > self.options.budget_ms:
-            self.rate = None  # even the median request misses: the model alone is slower than the budget
         elif self.failed is None:
             self.rate = rate * 1.35
         elif self.passed is None:
@@ -208,6 +206,9 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
         print(f"  batch-1 overhead: {overhead}", flush=True)
         exec_1 = float(target.info["batching"]["batch_exec_ms"].get("1", 30.0)) / 1000
         target.search = CapacitySearch(0.45 / max(exec_1, 1e-3), options)
+        if overhead.get("client_e2e_ms_p50", math.inf) > options.budget_ms:
+            print("  a lone request already misses the budget (model too slow here): no capacity search")
+            target.search.rate = None
         results[target.label] = {
             "label": target.label,
             "batching": target.info["batching"],
