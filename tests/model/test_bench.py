@@ -4,7 +4,10 @@ from worlddrive.cli import main
 
 
 def test_bench_model_json(capsys):
-    assert main(["bench", "model", "--json", "--runs", "3", "--warmup", "1", "--batch", "2"]) == 0
+    assert (
+        main(["bench", "model", "--json", "--runs", "3", "--warmup", "1", "--batch", "2", "--threads", "1"])
+        == 0
+    )
     report = json.loads(capsys.readouterr().out)
     assert report["preset"] == "cpu" and report["batch"] == 2 and report["runs"] == 3
     for stage in ("encoders", "planner", "rewarder", "total"):
@@ -14,7 +17,7 @@ def test_bench_model_json(capsys):
 
 
 def test_bench_model_table(capsys):
-    assert main(["bench", "model", "--runs", "2", "--warmup", "0"]) == 0
+    assert main(["bench", "model", "--runs", "2", "--warmup", "0", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "median ms" in out and "rewarder" in out
 
