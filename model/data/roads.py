@@ -125,6 +125,24 @@ class RoadMap:
         return area
 
     @cached_property
+    def route_direction_area(self):
+        """Lanes of the route's roadblocks: every lane of a road direction (or connector) the route uses.
+
+        Lane ids name their road and direction (``main_f0``, ``cross_b1``, ``conn_left``); the
+        groups are the ids without their trailing lane number. Centres outside this area (and outside
+        intersections) are on oncoming lanes for NAVSIM v2's driving-direction compliance.
+        """
+        groups = {lane.lane_id.rstrip("0123456789") for lane in self.lanes if lane.on_route}
+        polygons = [
+            p
+            for p, lane in zip(self.lane_polygons, self.lanes, strict=True)
+            if lane.lane_id.rstrip("0123456789") in groups
+        ]
+        area = shapely.union_all(polygons)
+        shapely.prepare(area)
+        return area
+
+    @cached_property
     def route_line(self) -> LineString:
         return LineString(self.route)
 
@@ -153,11 +171,25 @@ class RoadMap:
             best_s = np.where(better, cumulative[start] + u * np.sqrt(length2), best_s)
         return best_s
 
+    def route_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (m) of each (K, 2) point to the route centreline polyline."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        route = self.route
+        _, nearest = self._route_tree.query(points)
+        best = np.full(len(points), np.inf)
+        for offset in (-1, 0):
+            start = np.clip(nearest + offset, 0, len(route) - 2)
+            a, seg = route[start], route[start + 1] - route[start]
+            u = np.clip(((points - a) * seg).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12), 0.0, 1.0)
+            best = np.minimum(best, np.hypot(*(points - a - u[:, None] * seg).T))
+        return best
+
 
 _CACHED_GEOMETRIES = (
     "drivable_area",
     "lane_polygons",
     "route_area",
+    "route_direction_area",
     "intersection_area",
     "route_line",
     "_route_tree",

@@ -94,3 +94,32 @@ def constant_speed_plan(speed: float, lateral: float = 0.0) -> np.ndarray:
     y = lateral * (t / 4.0) ** 2
     heading = np.arctan2(np.gradient(y, t), speed) if speed > 0 else np.zeros(8)
     return np.stack([speed * t, y, heading], -1)
+
+
+def two_way_road(lane_width: float = 3.5, x_range: tuple[float, float] = (-60.0, 200.0)) -> RoadMap:
+    """A straight two-way road: the ego lane ``main_f0`` on y = 0 (along +x, on the route) and the
+    oncoming lane ``main_b0`` on y = ``lane_width`` (driving along -x)."""
+    x = np.arange(x_range[0], x_range[1] + 1e-9, 0.5)
+    forward = Lane("main_f0", np.stack([x, np.zeros_like(x)], -1), lane_width, on_route=True)
+    backward = Lane("main_b0", np.stack([x[::-1], np.full_like(x, lane_width)], -1), lane_width)
+    low, high = -lane_width / 2, 1.5 * lane_width
+    polygon = np.array([[x[0], low], [x[-1], low], [x[-1], high], [x[0], high]])
+    markings = [Marking(np.stack([x, np.full_like(x, y)], -1), "white", False) for y in (low, high)]
+    markings.append(Marking(np.stack([x, np.full_like(x, lane_width / 2)], -1), "yellow", False))
+    return RoadMap(
+        lanes=(forward, backward),
+        drivable_polygons=(polygon,),
+        intersection_polygons=(),
+        markings=tuple(markings),
+        route=forward.centerline,
+        kind="straight",
+    )
+
+
+def arc_plan(speed: float, curvature: float) -> np.ndarray:
+    """(8, 3) plan along a circular arc of signed ``curvature`` (1/m, left positive) at ``speed``."""
+    arc = speed * 0.5 * np.arange(1, 9)
+    if abs(curvature) < 1e-12:
+        return np.stack([arc, np.zeros(8), np.zeros(8)], -1)
+    heading = curvature * arc
+    return np.stack([np.sin(heading) / curvature, (1.0 - np.cos(heading)) / curvature, heading], -1)
