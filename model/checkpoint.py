@@ -117,6 +117,7 @@ def load_checkpoint(
             )
     model.load_state_dict(state, strict=True)
     model.planner.clear_query_cache()
+    model.rewarder.clear_query_cache()
     model.vae.clear_padding_cache()
     model.to(device)
     vae_bf16, network_bf16 = default_precision(config.preset, torch.device(device))

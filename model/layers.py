@@ -99,11 +99,19 @@ class DecoderLayer(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.attention_dropout = dropout
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def self_block(self, x: torch.Tensor) -> torch.Tensor:
+        """LN(x + SA(x)): depends on the queries only."""
         p = self.attention_dropout if self.training else 0.0
-        x = self.norm1(x + self.dropout(self.self_attention(x, x, p)))
+        return self.norm1(x + self.dropout(self.self_attention(x, x, p)))
+
+    def memory_block(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """LN(x + CA(x, mem)), then LN(x + FFN(x))."""
+        p = self.attention_dropout if self.training else 0.0
         x = self.norm2(x + self.dropout(self.cross_attention(x, memory, p)))
         return self.norm3(x + self.dropout(self.ffn(x)))
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        return self.memory_block(self.self_block(x), memory)
 
 
 class TransformerDecoder(nn.Module):
@@ -115,10 +123,26 @@ class TransformerDecoder(nn.Module):
             DecoderLayer(dim, config.heads, config.ffn, config.dropout) for _ in range(config.layers)
         )
 
-    def forward(self, queries: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def first_self_block(self, queries: torch.Tensor) -> torch.Tensor:
+        """The first layer's self-attention block of (Q, D) queries -> (Q, D).
+
+        For learned queries that are the same for every input (the planner's anchors, the
+        rewarder's future-scene queries) this is a constant of the weights: callers compute it once
+        in eval mode and pass it to :meth:`forward`.
+        """
+        return self.layers[0].self_block(queries[None])[0]
+
+    def forward(
+        self, queries: torch.Tensor, memory: torch.Tensor, first_self_block: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """queries (B, Q, D), memory (B, N, D) -> (B, Q, D); ``first_self_block`` (Q, D) skips layer 0's
+        self-attention (it must equal ``first_self_block(queries[0])``)."""
         x = queries
-        for layer in self.layers:
-            x = layer(x, memory)
+        for index, layer in enumerate(self.layers):
+            if index == 0 and first_self_block is not None:
+                x = layer.memory_block(first_self_block.expand(x.shape[0], -1, -1), memory)
+            else:
+                x = layer(x, memory)
         return x
 
 

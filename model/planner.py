@@ -99,7 +99,7 @@ class MultiModalPlanner(nn.Module):
             init_normal(module)
         for module in (self.offset_head, self.imitation_head, self.sim_heads):
             init_normal(module)
-        self._query_cache: tuple[tuple, torch.Tensor] | None = None
+        self._query_cache: tuple[tuple, tuple[torch.Tensor, torch.Tensor]] | None = None
 
     def inherit(
         self, trajectory_encoder: TrajectoryEncoder, patch_proj: nn.Conv2d, condition_proj: nn.Linear
@@ -119,20 +119,21 @@ class MultiModalPlanner(nn.Module):
         return super().train(mode)
 
     def anchor_queries(self) -> torch.Tensor:
-        """(N, d) decoder queries from the anchors.
-
-        They depend on weights only, so without gradients in eval mode they are computed once per
-        device and autocast dtype (``train()``, ``inherit`` and ``clear_query_cache`` drop them).
-        """
-        cacheable = not self.training and not torch.is_grad_enabled()
-        key = (self.anchors.device, torch.get_autocast_dtype(self.anchors.device.type), self._autocast_on())
-        if cacheable and self._query_cache is not None and self._query_cache[0] == key:
-            return self._query_cache[1]
+        """(N, d) decoder queries from the anchors."""
         encoded = self.trajectory_encoder.encode_anchors(self.anchors)
-        queries = self.traj_projector(self.traj_wm_proj(encoded))
-        if cacheable:
-            self._query_cache = (key, queries)
-        return queries
+        return self.traj_projector(self.traj_wm_proj(encoded))
+
+    def decoder_queries(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The anchor queries (N, d) and, in eval mode without gradients, the decoder's first
+        self-attention block over them (N, d). Both depend on weights only, so there they are computed
+        once per device and autocast state (``train()``, ``inherit`` and ``clear_query_cache`` drop them)."""
+        if self.training or torch.is_grad_enabled():
+            return self.anchor_queries(), None
+        key = (self.anchors.device, torch.get_autocast_dtype(self.anchors.device.type), self._autocast_on())
+        if self._query_cache is None or self._query_cache[0] != key:
+            queries = self.anchor_queries()
+            self._query_cache = (key, (queries, self.decoder.first_self_block(queries)))
+        return self._query_cache[1]
 
     def _autocast_on(self) -> bool:
         return torch.is_autocast_enabled(self.anchors.device.type)
@@ -154,8 +155,8 @@ class MultiModalPlanner(nn.Module):
         visual = self.visual_tokens(adapted_history)
         ego = self.ego_status_encoder(ego_status.to(visual.dtype))[:, None]
         memory = torch.cat([visual, ego], dim=1)
-        queries = self.anchor_queries().to(visual.dtype).expand(batch, -1, -1)
-        features = self.decoder(queries, memory)
+        queries, first_block = self.decoder_queries()
+        features = self.decoder(queries.to(visual.dtype).expand(batch, -1, -1), memory, first_block)
         offsets = self.offset_head(features).view(batch, -1, NUM_POSES, 3)
         offset_tokens = self.trajectory_encoder.encode_offsets(offsets.float()).to(features.dtype)
         imitation = self.imitation_head(features + offset_tokens).squeeze(-1)

@@ -49,6 +49,28 @@ class FutureAwareRewarder(nn.Module):
         self.trajectory_decoder = TransformerDecoder(d, config.trajectory_decoder)
         self.reward_head = head(d, 128, 1)
         init_normal(self)
+        self._query_cache: tuple[tuple, tuple[torch.Tensor, torch.Tensor]] | None = None
+
+    def train(self, mode: bool = True) -> FutureAwareRewarder:
+        self._query_cache = None
+        return super().train(mode)
+
+    def clear_query_cache(self) -> None:
+        """Forget the cached query block (after changing weights in eval mode)."""
+        self._query_cache = None
+
+    def scene_queries(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The M future-scene queries with positions (M, d) and, in eval mode without gradients, the
+        scene decoder's first self-attention block over them: constants of the weights, computed once
+        per device and autocast state."""
+        queries = self.future_queries.weight + self.query_positions
+        if self.training or torch.is_grad_enabled():
+            return queries, None
+        device = queries.device
+        key = (device, torch.get_autocast_dtype(device.type), torch.is_autocast_enabled(device.type))
+        if self._query_cache is None or self._query_cache[0] != key:
+            self._query_cache = (key, (queries, self.scene_decoder.first_self_block(queries)))
+        return self._query_cache[1]
 
     def forward(self, visual_tokens: torch.Tensor, candidate_tokens: torch.Tensor) -> RewarderOutput:
         """visual_tokens (B, T, d) from the planner; candidate_tokens (B, K, d) -> rewards (B, K)."""
@@ -59,8 +81,10 @@ class FutureAwareRewarder(nn.Module):
             visual_tokens[:, None].expand(-1, num_candidates, -1, -1).reshape(batch * num_candidates, -1, d)
         )
         memory = torch.cat([visual, candidates], dim=1)  # (BK, T + 1, d)
-        queries = (self.future_queries.weight + self.query_positions).to(dtype)
-        scene = self.scene_decoder(queries.expand(batch * num_candidates, -1, -1), memory)  # (BK, M, d)
+        queries, first_block = self.scene_queries()
+        scene = self.scene_decoder(
+            queries.to(dtype).expand(batch * num_candidates, -1, -1), memory, first_block
+        )  # (BK, M, d)
         trajectory = self.trajectory_decoder(candidates, scene)[:, 0]  # (BK, d)
         fused = trajectory + scene.mean(dim=1)
         rewards = self.reward_head(fused).float().view(batch, num_candidates)

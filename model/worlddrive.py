@@ -186,14 +186,15 @@ class WorldDrive(nn.Module):
         self.vae.decode_bf16 = self.vae_bf16 and self.device.type == "cuda"
 
     def compile_plan(self, mode: str | None = None) -> None:
-        """``torch.compile`` the plan path's heavy parts in place: VAE encoder, planner decoder, rewarder.
+        """``torch.compile`` the plan path's heavy parts in place: the VAE encoder and the decoders.
 
         State dict keys are unchanged. Shapes are static, so each batch size compiles once (call
         :meth:`warmup`). On CUDA the default mode is ``reduce-overhead`` (CUDA graphs).
         """
         if mode is None and self.device.type == "cuda":
             mode = "reduce-overhead"
-        for module in (self.vae.vae.encoder, self.planner.decoder, self.rewarder):
+        decoders = (self.planner.decoder, self.rewarder.scene_decoder, self.rewarder.trajectory_decoder)
+        for module in (self.vae.vae.encoder, *decoders):
             module.compile(dynamic=False, mode=mode)
 
     def set_vocabulary(self, vocabulary: TrajectoryVocabulary) -> None:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.planner import planner_scores
+from model.planner import planner_scores, select_top_k
 from model.types import EgoStatus, InvalidInputError
 from model.worlddrive import PlanOutput, WorldDrive
 
@@ -159,3 +159,21 @@ def test_from_preset_is_seeded():
 
 def test_warmup_runs(cpu_model):
     cpu_model.warmup([1, 2])
+
+
+def test_cached_constant_query_blocks_equal_the_uncached_path(cpu_model, plan_inputs):
+    frames, ego = plan_inputs
+    with torch.no_grad():
+        adapted = cpu_model.encode_history(frames)
+        cached = cpu_model.planner(adapted, ego)  # anchor queries and first self-attention block cached
+        assert cpu_model.planner.decoder_queries()[1] is not None
+        top = select_top_k(cached, cpu_model.anchors, 5)
+        tokens = cpu_model.planner.trajectory_encoder.encode_candidates(top.anchors, top.offsets)
+        cached_rewards = cpu_model.rewarder(cached.visual_tokens, tokens).rewards
+    with torch.enable_grad():  # eval mode with gradients: everything recomputed
+        full = cpu_model.planner(adapted, ego)
+        assert cpu_model.planner.decoder_queries()[1] is None
+        full_rewards = cpu_model.rewarder(full.visual_tokens, tokens).rewards
+    torch.testing.assert_close(cached.imitation_logits, full.imitation_logits.detach(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(cached.offsets, full.offsets.detach(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(cached_rewards, full_rewards.detach(), atol=1e-5, rtol=1e-5)
