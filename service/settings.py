@@ -59,7 +59,9 @@ class Settings(BaseSettings):
         default=64, ge=1, description="queued /plan requests beyond which 503 at once"
     )
     retry_after_s: int = Field(default=1, ge=1, description="Retry-After sent with 503 answers")
-    default_k: int = Field(default=5, ge=1, le=MAX_K)
+    default_k: int = Field(
+        default=5, ge=1, le=MAX_K, description="candidates returned when a request gives no k"
+    )
     warmup: bool = Field(default=True, description="run every batch size once before reporting ready")
 
     # --- requests ---
