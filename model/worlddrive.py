@@ -16,6 +16,7 @@ planner's frozen copy (equal to the world model's at inheritance).
 
 from __future__ import annotations
 
+import operator
 import time
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import AbstractContextManager, nullcontext
@@ -306,7 +307,11 @@ class WorldDrive(nn.Module):
             )
         if not torch.isfinite(ego_status).all():
             raise InvalidInputError("ego_status", "values must be finite")
-        if not isinstance(k, int) or not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
+        try:
+            k = operator.index(k)
+        except TypeError:
+            raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}") from None
+        if not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
             raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
         ego_status = ego_status.to(self.device, torch.float32)
         start = time.perf_counter()

@@ -90,6 +90,7 @@ def test_plan_rejects_bad_input_naming_the_field(cpu_model, plan_inputs):
         ((frames, ego * float("nan")), {}, "ego_status"),
         ((frames, ego), {"k": 0}, "k"),
         ((frames, ego), {"k": 17}, "k"),
+        ((frames, ego), {"k": 2.5}, "k"),
     ]
     for args, kwargs, field in cases:
         with pytest.raises(InvalidInputError) as error:
