@@ -27,6 +27,7 @@ import numpy as np
 from model.data.agents import AgentTracks, time_index
 from model.data.geometry import box_corners, to_local
 from model.data.roads import RoadMap
+from model.data.traffic_lights import LAMP_COLORS, POLE_SIZE, TrafficLights
 from model.types import InvalidInputError
 
 BEV_RESOLUTION_M = 0.2
@@ -230,6 +231,7 @@ _NEAR_M = 0.15
 _GLASS = (34, 40, 52)
 _STRIPE = (245, 245, 245)
 _SHADOW = (40, 40, 42)
+_POLE = np.array([52.0, 54.0, 58.0])
 
 
 def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
@@ -305,12 +307,20 @@ def _draw_boxes(
     order = np.argsort(-depth)
     agent_idx, face_idx = agent_idx[order], face_idx[order]
     is_vehicle = np.array([agents.kinds[i] == "vehicle" for i in visible])
+    is_light = np.array([agents.kinds[i] == "light" for i in visible])
+    lamp = _bands(quads[:, :4], 0.72, 0.95, inset=0.15)
     # Everything to paint, far to near: shadows first (they lie on the ground), then each face
     # followed by its window (vehicles) or reflective stripe (static objects).
     polygons = [shadows[a] for a in np.argsort(-distance[visible])]
     colors = [_SHADOW] * len(polygons)
     for a, f in zip(agent_idx, face_idx, strict=True):
         polygons.append(quads[a, f])
+        if is_light[a]:  # a signal column: dark body, its lamp lit in the current colour
+            colors.append(tuple((_POLE * _FACE_SHADE[f]).tolist()))
+            if f < 4:
+                polygons.append(lamp[a, f])
+                colors.append(tuple(colors_rgb[a].tolist()))
+            continue
         colors.append(tuple((colors_rgb[a] * _FACE_SHADE[f]).tolist()))
         if f < 4:
             polygons.append(glass[a, f] if is_vehicle[a] else stripe[a, f])
@@ -334,10 +344,41 @@ def _draw_boxes(
 # Frames
 
 
+def _with_signals(agents: AgentTracks, lights: TrafficLights, step: int) -> AgentTracks:
+    """A one-step AgentTracks of the agents at ``step`` plus the signal columns, lamps in their state."""
+    count = len(lights)
+    state = lights.states[:, int(np.clip(step, 0, lights.states.shape[1] - 1))]
+    poles = AgentTracks(
+        ids=tuple(f"signal_{i}" for i in lights.ids),
+        kinds=("light",) * count,
+        poses=lights.poles[:, None, :],
+        velocities=np.zeros((count, 1, 2)),
+        sizes=np.tile(np.array(POLE_SIZE, dtype=np.float64), (count, 1)),
+        colors=LAMP_COLORS[state],
+    )
+    if len(agents) == 0:
+        return poles
+    return AgentTracks(
+        ids=agents.ids + poles.ids,
+        kinds=agents.kinds + poles.kinds,
+        poses=np.concatenate([agents.poses[:, step : step + 1], poles.poses]),
+        velocities=np.concatenate([agents.velocities[:, step : step + 1], poles.velocities]),
+        sizes=np.concatenate([agents.sizes, poles.sizes]),
+        colors=np.concatenate([agents.colors, poles.colors]),
+    )
+
+
 def render_view(
-    road_map: RoadMap, agents: AgentTracks, pose: np.ndarray, time_s: float, height: int, width: int
+    road_map: RoadMap,
+    agents: AgentTracks,
+    pose: np.ndarray,
+    time_s: float,
+    height: int,
+    width: int,
+    lights: TrafficLights | None = None,
 ) -> np.ndarray:
-    """(H, W, 3) uint8 RGB front-camera view from ego pose ``pose`` at ``time_s`` on the timeline."""
+    """(H, W, 3) uint8 RGB front-camera view from ego pose ``pose`` at ``time_s`` on the timeline
+    (with the signal columns of ``lights``, if any)."""
     if not (8 <= height <= 4096 and 8 <= width <= 4096):
         raise InvalidInputError("size", f"image size {height}x{width} must be within 8..4096 pixels per side")
     factor = 2 if width <= 256 else 1  # supersample small frames
@@ -356,7 +397,10 @@ def render_view(
     image += sky
     image = np.clip(image, 0, 255).astype(np.uint8)
     step = int(np.clip(time_index(time_s), 0, agents.poses.shape[1] - 1)) if len(agents) else 0
-    _draw_boxes(image, camera, pose, agents, step)
+    if lights is not None and len(lights):
+        _draw_boxes(image, camera, pose, _with_signals(agents, lights, time_index(time_s)), 0)
+    else:
+        _draw_boxes(image, camera, pose, agents, step)
     if factor > 1:
         image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
     return image
@@ -365,10 +409,17 @@ def render_view(
 class SceneCamera:
     """The ``FrameSource`` of a procedural sample: renders its scene from any pose and time."""
 
-    def __init__(self, road_map: RoadMap, agents: AgentTracks, ego_poses: np.ndarray) -> None:
+    def __init__(
+        self,
+        road_map: RoadMap,
+        agents: AgentTracks,
+        ego_poses: np.ndarray,
+        lights: TrafficLights | None = None,
+    ) -> None:
         self.road_map = road_map
         self.agents = agents
         self.ego_poses = ego_poses
+        self.lights = lights
 
     def frames(self, times_s, poses, height: int, width: int) -> np.ndarray:
         if poses is None:
@@ -378,7 +429,7 @@ class SceneCamera:
             raise ValueError(f"expected {len(times_s)} poses of [x, y, heading], got {list(poses.shape)}")
         return np.stack(
             [
-                render_view(self.road_map, self.agents, pose, t, height, width)
+                render_view(self.road_map, self.agents, pose, t, height, width, self.lights)
                 for t, pose in zip(times_s, poses, strict=True)
             ]
         )

@@ -56,7 +56,7 @@ from model.evaluation.pdm import (
 from model.types import EgoStatus
 
 SPLITS = ("train", "val", "test")
-SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000}
+SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000, "hard": 30_000_000}
 SPLIT_CAPACITY = 10_000_000  # indices per split
 MAX_ATTEMPTS = 8
 COMMAND_LOOKAHEAD_M = 20.0
@@ -445,7 +445,15 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
 
 
 def make_sample(split: str, index: int) -> DrivingSample:
-    """Sample ``index`` of ``split``; the same arguments always give the same sample."""
+    """Sample ``index`` of ``split``; the same arguments always give the same sample.
+
+    ``"hard"`` is the NAVSIM-v2-style split of ``model.data.hard`` (signals, reactive traffic,
+    two-stage follow-ups); train / val / test are generated here.
+    """
+    if split == "hard":
+        from model.data.hard import make_hard_sample
+
+        return make_hard_sample(index)
     seed = split_seed(split, index)
     for attempt in range(MAX_ATTEMPTS):
         rng = np.random.default_rng([seed, attempt])

@@ -8,18 +8,22 @@ samples render their frames from any ego pose; samples loaded from NAVSIM/OpenSc
 have no map (their ``scorer_context`` raises).
 
 The planner sees only ``AgentInput``: ego status, the ego's past poses and the camera history.
+``previous_agent_input`` is the same view one frame (0.5 s) earlier, for NAVSIM v2's two-frame
+extended comfort. Samples of the hard split also carry traffic lights, the data for reactive traffic
+and their stage-2 follow-up scenes (``model.data.hard``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from model.data.agents import AgentTracks, time_index
 from model.data.geometry import to_global, to_local
 from model.data.roads import RoadMap
+from model.data.traffic_lights import TrafficLights
 from model.types import (
     FRAME_INTERVAL_S,
     NUM_FUTURE_FRAMES,
@@ -29,6 +33,9 @@ from model.types import (
     EgoStatus,
     validate_trajectory,
 )
+
+if TYPE_CHECKING:
+    from model.evaluation.reactive import ReactiveTraffic
 
 HISTORY_TIMES_S = tuple(-FRAME_INTERVAL_S * (NUM_HISTORY_FRAMES - 1 - i) for i in range(NUM_HISTORY_FRAMES))
 FUTURE_TIMES_S = tuple(FRAME_INTERVAL_S * (i + 1) for i in range(NUM_FUTURE_FRAMES))
@@ -89,6 +96,11 @@ class DrivingSample:
     camera: FrameSource
     reference_trajectory: np.ndarray | None = None  # PDM-Closed-style reference (8, 3)
     reference_progress: float = 0.0
+    # hard split (``model.data.hard``); None / () elsewhere
+    traffic_lights: TrafficLights | None = None
+    reactive: ReactiveTraffic | None = None
+    follow_ups: tuple[Any, ...] = ()  # stage-2 scenes: (start (3,) in this frame, DrivingSample)
+    synthetic: bool = False  # a stage-2 follow-up: no human-penalty filter (NAVSIM)
 
     @property
     def driving_command(self) -> str:
@@ -117,20 +129,76 @@ class DrivingSample:
 
     def scorer_context(self):
         """The PDM scorer's view of this scene (``model.evaluation.pdm.ScorerContext``)."""
-        from model.evaluation.pdm import ScorerContext
+        from model.evaluation.pdm import ScorerContext, poses_to_states
 
         if self.road_map is None:
             raise ValueError(f"sample {self.token} has no map: it cannot be PDM-scored")
+        logged = poses_to_states(self.ego_poses)
+        previous = logged[time_index(-PREVIOUS_FRAME_S)]
         return ScorerContext(
             road_map=self.road_map,
             agents=self.agents,
             ego_velocity=np.asarray(self.ego_status.velocity),
             ego_acceleration=np.asarray(self.ego_status.acceleration),
             reference_progress=self.reference_progress,
+            traffic_lights=self.traffic_lights,
+            history_states=logged[: time_index(0.0) + 1],
+            human_trajectory=None if self.synthetic else self.expert_trajectory,
+            previous_velocity=previous[3:5].copy(),  # body frame = that frame's axes
+            reactive=self.reactive,
         )
+
+    def previous_agent_input(self) -> AgentInput:
+        """The planner's view one frame earlier (t = -0.5 s), in that frame's ego coordinates.
+
+        Its history reaches t = -2.0 s, before the logged timeline: that ego pose is extrapolated
+        back from t = -1.5 s at constant velocity and the other agents are drawn as at t = -1.5 s.
+        """
+        from model.data.generate import driving_command
+        from model.evaluation.pdm import poses_to_states
+
+        times = tuple(t - PREVIOUS_FRAME_S for t in HISTORY_TIMES_S)
+        origin = self.ego_poses[time_index(-PREVIOUS_FRAME_S)]
+        world = np.stack([self._pose_at(t) for t in times])
+        status_state = poses_to_states(self.ego_poses)[time_index(-PREVIOUS_FRAME_S)]
+        route = to_local(self.road_map.route, origin) if self.road_map is not None else None
+        command = driving_command(route, np.zeros(2)) if route is not None else self.driving_command
+        status = EgoStatus(
+            velocity=(float(status_state[3]), float(status_state[4])),
+            acceleration=(float(status_state[5]), float(status_state[6])),
+            driving_command=command,
+        )
+        history = np.concatenate([to_local(world[:, :2], origin), (world[:, 2:] - origin[2])], axis=1)
+        camera = _ShiftedHistory(self.camera, times, world)
+        return AgentInput(f"{self.token}@-{PREVIOUS_FRAME_S:g}s", status, history, camera)
+
+    def _pose_at(self, t_s: float) -> np.ndarray:
+        """Logged ego pose at ``t_s``; before the timeline, extrapolated at the first step's velocity."""
+        index = time_index(t_s)
+        if index >= 0:
+            return self.ego_poses[index]
+        first, second = self.ego_poses[0], self.ego_poses[1]
+        steps = -index
+        return np.array([*(first[:2] - steps * (second[:2] - first[:2])), first[2]])
 
     def logged_poses_at(self, times_s: tuple[float, ...]) -> np.ndarray:
         return self.ego_poses[[time_index(t) for t in times_s]]
+
+
+PREVIOUS_FRAME_S = 0.5
+
+
+class _ShiftedHistory:
+    """History frames of the previous frame: asked for t = -1.5 .. 0, renders t - 0.5 s from the
+    given world poses (planners see it like any camera history)."""
+
+    def __init__(self, source: FrameSource, times_s: tuple[float, ...], poses: np.ndarray) -> None:
+        self._source, self._times, self._poses = source, times_s, poses
+
+    def frames(self, times_s, poses, height, width):
+        if poses is not None or tuple(times_s) != HISTORY_TIMES_S:
+            raise ValueError("a planner may only see the history frames")
+        return self._source.frames(self._times, self._poses, height, width)
 
 
 class _HistoryOnly:

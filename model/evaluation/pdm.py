@@ -255,6 +255,22 @@ def trajectories_to_states(
     return states
 
 
+def poses_to_states(poses: np.ndarray) -> np.ndarray:
+    """(T, 3) rear-axle poses at 10 Hz (a log) -> (T, 7) states, derivatives by finite differences."""
+    poses = np.asarray(poses, dtype=np.float64)
+    heading = np.unwrap(poses[:, 2])
+    vel = np.gradient(poses[:, :2], DT_S, axis=0, edge_order=2)
+    acc = np.gradient(vel, DT_S, axis=0, edge_order=2)
+    c, s = np.cos(heading), np.sin(heading)
+    states = np.empty((len(poses), 7))
+    states[:, STATE_X], states[:, STATE_Y], states[:, STATE_HEADING] = poses[:, 0], poses[:, 1], heading
+    states[:, STATE_VX] = c * vel[:, 0] + s * vel[:, 1]
+    states[:, STATE_VY] = -s * vel[:, 0] + c * vel[:, 1]
+    states[:, STATE_AX] = c * acc[:, 0] + s * acc[:, 1]
+    states[:, STATE_AY] = -s * acc[:, 0] + c * acc[:, 1]
+    return states
+
+
 def ego_boxes(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Corners (..., 4, 2: FL, RL, RR, FR) and centres (..., 2) of the ego box for rear-axle states."""
     heading = states[..., STATE_HEADING]
