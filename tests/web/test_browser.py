@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_server import live_server
 from PIL import Image
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -37,25 +36,6 @@ from selenium import webdriver  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import Select, WebDriverWait  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def base_url(tmp_path_factory):
-    from service.app import create_app
-    from service.settings import Settings
-
-    settings = Settings(
-        _env_file=None,
-        checkpoint=None,
-        latency_budget_ms=60_000.0,
-        max_batch_size=2,
-        warmup=False,
-        data_dir=tmp_path_factory.mktemp("web-data"),
-        simulation_worker="process",
-        simulation_max_steps=20,
-    )
-    with live_server(create_app(settings)) as base:
-        yield base
 
 
 @pytest.fixture(scope="module")
