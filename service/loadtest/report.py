@@ -100,8 +100,12 @@ def plot_sweep(levels: list[dict[str, Any]], path: Path, title: str = "WorldDriv
     latency_axis.set_ylabel("/plan 2xx latency from intended send (ms)")
     latency_axis.grid(True, which="both", alpha=0.3)
     latency_axis.legend(ncol=5, fontsize=8)
-    simulate_rates = sorted({level["simulate"]["offered_rps"] for level in levels})
-    latency_axis.set_title(f"{title}\n/simulate offered rps: {', '.join(f'{r:g}' for r in simulate_rates)}")
+    simulate_rates = sorted({level["simulate"]["nominal_rps"] for level in levels})
+    arrivals = sorted({level["arrivals"] for level in levels})
+    latency_axis.set_title(
+        f"{title}: {', '.join(arrivals)} arrivals, "
+        f"/simulate at {', '.join(f'{r:g}' for r in simulate_rates)} rps"
+    )
     success = [100 * (level["plan"]["ok_fraction"] or 0.0) for level in levels]
     achieved = [level["plan"]["achieved_ok_rps"] for level in levels]
     success_axis.plot(offered, success, "o-", color="tab:green", label="2xx %")

@@ -54,13 +54,14 @@ def bev_png(candidates: np.ndarray, rewards: np.ndarray, selected: int, scene: D
     colours = reward_colours(rewards)
     points = np.concatenate([candidates[..., :2].reshape(-1, 2), np.zeros((1, 2))])
     x_low, x_high = min(-8.0, points[:, 0].min() - 5), max(25.0, points[:, 0].max() + 8)
-    half_width = max(12.0, np.abs(points[:, 1]).max() + 6, (x_high - x_low) / 2.2)
+    span = max(x_high - x_low, 2 * (np.abs(points[:, 1]).max() + 6))  # a square view
+    x_high, half_width = x_low + span, span / 2
     if scene is not None:
         x_min, x_max, y_min, y_max = BEV_EXTENT_M
         background = bev_image(scene, None, None, size=640, extent_m=BEV_EXTENT_M, show_expert=True)
         axis.imshow(background, extent=(y_max, y_min, x_min, x_max), interpolation="bilinear")
         x_low, x_high = max(x_low, x_min), min(x_high, x_max)
-        half_width = min(half_width, y_max)
+        half_width = min(half_width, y_max, (x_high - x_low) / 2)
         axis.plot([], [], color=np.array(EXPERT_COLOR) / 255, linewidth=2, label="expert")
     else:
         axis.set_facecolor("#5a5a5a")
