@@ -15,10 +15,10 @@ DEFAULT_RUN_ROOT = "runs/curriculum"
 
 # Per-phase defaults sized for the 2-core CPU curriculum: (steps, batch per replica, lr).
 PHASE_DEFAULTS = {
-    "vae": (300, 4, 1e-3),
-    "world-model": (1500, 16, 5e-4),
-    "planner": (1500, 32, 5e-4),
-    "rewarder": (800, 32, 3e-4),
+    "vae": (150, 2, 1e-3),
+    "world-model": (200, 8, 5e-4),
+    "planner": (250, 16, 5e-4),
+    "rewarder": (200, 16, 3e-4),
 }
 PHASE_HELP = {
     "vae": "phase 0 (cpu preset): fit the small causal VAE on procedural frames, then freeze it",
@@ -86,6 +86,7 @@ def register(cli) -> None:
     plan.add_argument("--anchors-cache-dir", default="var/cache")
     plan.add_argument("--threads", type=_positive, default=2)
     plan.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+    plan.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
     world = cli.add_command(
         "world-model",
@@ -105,6 +106,7 @@ def register(cli) -> None:
     world.add_argument("--seed", type=int, default=0)
     world.add_argument("--threads", type=_positive, default=2)
     world.add_argument("--json", action="store_true")
+    world.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
 
 def _positive(text: str) -> int:
@@ -136,6 +138,12 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
         type=_positive,
         default=None,
         help="rows whose expert/counterfactual futures are VAE-encoded for the world model (default: all)",
+    )
+    parser.add_argument(
+        "--rewarder-samples",
+        type=_positive,
+        default=None,
+        help="rows the rewarder's candidates (PDM + TA-DiT targets) are prepared for (default: all)",
     )
     parser.add_argument("--vocabulary-samples", type=_positive, default=4096)
     parser.add_argument("--seed", type=int, default=0)
@@ -218,8 +226,8 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.runner import evaluate, format_table
-    from model.training.evaluate_plan import evaluate_model, gap_closed, table_rows
+    from model.evaluation.runner import evaluate
+    from model.training.evaluate_plan import evaluate_model, format_reports, gap_closed, table_rows
     from model.worlddrive import WorldDrive
 
     torch.set_num_threads(args.threads)
@@ -232,9 +240,11 @@ def _eval_plan(args: argparse.Namespace) -> int:
         checkpoints[name] = path
     samples = list(iter_split(args.split, args.samples))
     evaluations = []
+    served_k = None
     for name, path in checkpoints.items():
         model = WorldDrive.from_pretrained(path)
-        evaluations.append(evaluate_model(model, samples, tuple(args.top_k), name=name))
+        served_k = model.config.topk if served_k is None else served_k
+        evaluations.append(evaluate_model(model, samples, tuple(sorted({*args.top_k, served_k})), name=name))
     baselines = []
     if not args.no_baselines:
         anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
@@ -242,25 +252,26 @@ def _eval_plan(args: argparse.Namespace) -> int:
     reports = [r for e in evaluations for r in e.reports.values()] + baselines
     means = {r.name: r.means()["pdms"] for r in reports}
     main = evaluations[0]
-    served = f"worlddrive: rewarder top-{WorldDrive.from_pretrained(args.checkpoint).config.topk}"
+    served = f"worlddrive: rewarder top-{served_k}"  # what the service runs (k = config.topk)
     gap = None
     if baselines and served in means:
         gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
+    out = {
+        "split": args.split,
+        "samples": len(samples),
+        "checkpoints": checkpoints,
+        "rows": table_rows(reports),
+        "served_row": served,
+        "gap_closed_vs_constant_velocity": gap,
+        "seconds": {e.name: {"plan": e.plan_seconds, "score": e.score_seconds} for e in evaluations},
+    }
+    _write_json(out, args.json_out)
     if args.json:
-        out = {
-            "split": args.split,
-            "samples": len(samples),
-            "checkpoints": checkpoints,
-            "rows": table_rows(reports),
-            "served_row": served,
-            "gap_closed_vs_constant_velocity": gap,
-            "seconds": {e.name: {"plan": e.plan_seconds, "score": e.score_seconds} for e in evaluations},
-        }
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
     print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
-    print(format_table(reports))
+    print(format_reports(reports))
     if gap is not None:
         print(f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert PDMS gap")
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
@@ -284,9 +295,20 @@ def _eval_world_model(args: argparse.Namespace) -> int:
         seed=args.seed,
         plot_path=args.plot,
     )
+    _write_json(report, args.json_out)
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
     print(format_report(report))
     return 0
+
+
+def _write_json(report: dict, path: str | None) -> None:
+    if path is None:
+        return
+    from pathlib import Path
+
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(json.dumps(report, indent=2))

@@ -35,6 +35,8 @@ class PhaseOptions:
     cache_dir: str = "runs/cache"
     train_samples: int = 3000
     future_samples: int | None = None  # rows with future latents (world model); None: all
+    rewarder_samples: int | None = None  # rows the rewarder's candidates are prepared for; None: all
+    candidates_dir: str | None = None  # where the rewarder's candidates live; None: run_dir/candidates
     vocabulary_samples: int = 4096
     anchors_cache_dir: str = "var/cache"  # shared with `worlddrive eval baselines`
     steps: int = 100
@@ -197,13 +199,14 @@ def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
     check_vocabulary(model, anchors)
     frames = _frames(options, context, anchors)
     latents = _latents(options, context, model, frames)
-    candidates_dir = Path(options.run_dir) / "candidates"
+    candidates_dir = Path(options.candidates_dir or Path(options.run_dir) / "candidates")
     if context.is_main:
         prepare_candidates(
             model,
             latents,
             frames,
             candidates_dir,
+            count=options.rewarder_samples,
             seed=options.seed,
             workers=options.workers,
             progress=options.progress,
@@ -233,10 +236,10 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
 class CurriculumPlan:
     """Per-phase step counts, batch sizes and learning rates of ``train all``."""
 
-    vae: tuple[int, int, float] = (300, 4, 1e-3)
-    world_model: tuple[int, int, float] = (1500, 16, 5e-4)
-    planner: tuple[int, int, float] = (1500, 32, 5e-4)
-    rewarder: tuple[int, int, float] = (800, 32, 3e-4)
+    vae: tuple[int, int, float] = (150, 2, 1e-3)
+    world_model: tuple[int, int, float] = (200, 8, 5e-4)
+    planner: tuple[int, int, float] = (250, 16, 5e-4)
+    rewarder: tuple[int, int, float] = (200, 16, 3e-4)
 
 
 def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root: str) -> dict[str, dict]:

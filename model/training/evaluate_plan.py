@@ -98,9 +98,29 @@ def gap_closed(pdms: float, constant_velocity: float, expert: float) -> float:
     return float("nan") if abs(gap) < 1e-12 else (pdms - constant_velocity) / gap
 
 
+def format_reports(reports: list[PlannerReport]) -> str:
+    """The NAVSIM-style table (sub-scores and PDMS in %), with a name column as wide as needed."""
+    width = max([len("Planner"), *(len(r.name) for r in reports)]) + 2
+    header = f"{'Planner':<{width}}" + "".join(f"{label:>8}" for _, label in TABLE_COLUMNS)
+    lines = [header, "-" * len(header)]
+    for report in reports:
+        means = report.means()
+        cells = "".join(f"{100 * means[key]:>8.1f}" for key, _ in TABLE_COLUMNS)
+        lines.append(f"{report.name:<{width}}{cells}")
+    return "\n".join(lines)
+
+
 def table_rows(reports: list[PlannerReport]) -> list[dict[str, float | str]]:
     """JSON-ready rows: name plus sub-scores and PDMS as fractions."""
     return [{"planner": r.name, **r.means()} for r in reports]
 
 
-__all__ = ["TABLE_COLUMNS", "PlanEvaluation", "evaluate_model", "gap_closed", "model_inputs", "table_rows"]
+__all__ = [
+    "TABLE_COLUMNS",
+    "PlanEvaluation",
+    "evaluate_model",
+    "format_reports",
+    "gap_closed",
+    "model_inputs",
+    "table_rows",
+]
