@@ -317,8 +317,10 @@ async def get_simulation(request: Request, job_id: str) -> JSONResponse:
     response_class=Response,
     responses={
         200: {"content": {"video/mp4": {}}, "description": "9 frames, 0.5 s of driving apart"},
+        206: {"content": {"video/mp4": {}}, "description": "the requested byte range"},
         409: {"description": "the job has not succeeded (yet)"},
         410: {"description": "the video was deleted after the retention period"},
+        416: {"description": "the Range header is outside the file"},
         **error_responses(401, 404, 503),
     },
 )
@@ -336,14 +338,38 @@ async def get_simulation_video(request: Request, job_id: str) -> Response:
         raise _unavailable(error) from error
     if video is None:  # expired between the two reads
         raise ApiError(410, "expired", f"the video of {job_id} was deleted after the retention period", "id")
-    return Response(
-        video,
-        media_type="video/mp4",
-        headers={
-            "Content-Disposition": f'inline; filename="{job_id}.mp4"',
-            "Cache-Control": "private, max-age=3600",
-        },
-    )
+    headers = {
+        "Content-Disposition": f'inline; filename="{job_id}.mp4"',
+        "Cache-Control": "private, max-age=3600",
+        "Accept-Ranges": "bytes",
+    }
+    byte_range = _byte_range(request.headers.get("range"), len(video))
+    if byte_range is None:
+        return Response(video, media_type="video/mp4", headers=headers)
+    start, end = byte_range
+    headers["Content-Range"] = f"bytes {start}-{end}/{len(video)}"
+    return Response(video[start : end + 1], status_code=206, media_type="video/mp4", headers=headers)
+
+
+def _byte_range(header: str | None, size: int) -> tuple[int, int] | None:
+    """The (first, last) byte of a single ``Range: bytes=...`` request (Safari plays video only with
+    ranges); None for no or a multi-range header (the whole file is sent). Unsatisfiable: 416."""
+    if not header or not header.startswith("bytes=") or "," in header:
+        return None
+    first, _, last = header.removeprefix("bytes=").strip().partition("-")
+    try:
+        if first == "":  # the last N bytes
+            start, end = max(0, size - int(last)), size - 1
+        else:
+            start, end = int(first), min(int(last), size - 1) if last else size - 1
+    except ValueError:
+        return None
+    if start > end or start >= size:
+        raise ApiError(
+            416, "range_not_satisfiable", f"{header} is outside 0..{size - 1}", "Range",
+            headers={"Content-Range": f"bytes */{size}"},
+        )  # fmt: skip
+    return start, end
 
 
 @router.post(

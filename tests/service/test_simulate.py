@@ -182,8 +182,18 @@ def test_video_is_409_until_ready_then_an_mp4(client: TestClient) -> None:
     assert done["video"]["bytes"] == len(video) and done["video"]["frames"] == 9
     response = client.get(job["urls"]["video"])
     assert response.status_code == 200 and response.headers["content-type"] == "video/mp4"
-    assert response.content == video
+    assert response.content == video and response.headers["accept-ranges"] == "bytes"
     assert client.post(job["urls"]["cancel"]).status_code == 409  # already finished
+    # Byte ranges, as Safari asks for them before playing.
+    part = client.get(job["urls"]["video"], headers={"Range": "bytes=0-1"})
+    assert part.status_code == 206 and part.content == video[:2]
+    assert part.headers["content-range"] == f"bytes 0-1/{len(video)}"
+    tail = client.get(job["urls"]["video"], headers={"Range": "bytes=-10"})
+    assert tail.status_code == 206 and tail.content == video[-10:]
+    rest = client.get(job["urls"]["video"], headers={"Range": f"bytes={len(video) - 5}-"})
+    assert rest.status_code == 206 and rest.content == video[-5:]
+    outside = client.get(job["urls"]["video"], headers={"Range": f"bytes={len(video)}-"})
+    assert outside.status_code == 416 and outside.json()["error"]["field"] == "Range"
 
 
 def test_cancel_a_queued_job(client: TestClient) -> None:
