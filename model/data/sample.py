@@ -172,6 +172,12 @@ class DrivingSample:
         camera = _ShiftedHistory(self.camera, times, world)
         return AgentInput(f"{self.token}@-{PREVIOUS_FRAME_S:g}s", status, history, camera)
 
+    def previous_expert_trajectory(self) -> np.ndarray:
+        """(8, 3) the logged plan of the previous frame: poses at t = 0 .. 3.5 s in the t = -0.5 s frame."""
+        origin = self.ego_poses[time_index(-PREVIOUS_FRAME_S)]
+        poses = self.logged_poses_at(tuple(t - PREVIOUS_FRAME_S for t in POSE_TIMES_S))
+        return np.concatenate([to_local(poses[:, :2], origin), poses[:, 2:] - origin[2]], axis=1)
+
     def _pose_at(self, t_s: float) -> np.ndarray:
         """Logged ego pose at ``t_s``; before the timeline, extrapolated at the first step's velocity."""
         index = time_index(t_s)

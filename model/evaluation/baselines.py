@@ -31,6 +31,16 @@ class Planner(ABC):
         samples = samples if samples is not None else [None] * len(inputs)
         return np.stack([self.plan(i, s) for i, s in zip(inputs, samples, strict=True)])
 
+    def plan_previous_batch(
+        self, inputs: list[AgentInput], samples: list[DrivingSample] | None = None
+    ) -> np.ndarray | None:
+        """(B, 8, 3) plans at the previous frame (``DrivingSample.previous_agent_input``), for NAVSIM
+        v2's extended comfort; None where the planner cannot plan there (a privileged planner needs
+        a scene, and there is none at t = -0.5 s)."""
+        if self.requires_scene:
+            return None
+        return self.plan_batch(inputs, None)
+
 
 class ExpertPlanner(Planner):
     """The logged expert (IDM) future: NAVSIM's human agent."""
@@ -42,6 +52,12 @@ class ExpertPlanner(Planner):
         if sample is None:
             raise ValueError("the expert planner needs the sample")
         return sample.expert_trajectory.copy()
+
+    def plan_previous_batch(self, inputs, samples=None) -> np.ndarray | None:
+        """The logged plan of the previous frame (the log is consistent with itself)."""
+        if samples is None:
+            return None
+        return np.stack([sample.previous_expert_trajectory() for sample in samples])
 
 
 class ConstantVelocityPlanner(Planner):
@@ -79,7 +95,8 @@ class RandomAnchorPlanner(Planner):
 
 
 class OracleAnchorPlanner(Planner):
-    """The anchor with the best true PDMS for the sample: the ceiling of anchor-only planning."""
+    """The anchor with the best true PDMS (or EPDMS, with a scorer computing it) for the sample: the
+    ceiling of anchor-only planning."""
 
     name = "vocabulary_oracle"
     requires_scene = True
@@ -92,7 +109,8 @@ class OracleAnchorPlanner(Planner):
         if sample is None:
             raise ValueError("the oracle planner needs the sample")
         result = self.scorer.score(self.anchors, sample.scorer_context())
-        best = int(np.lexsort((result.progress, result.pdms))[-1])
+        score = result.pdms if result.extended is None else result.extended.epdms
+        best = int(np.lexsort((result.progress, score))[-1])
         return self.anchors[best].copy()
 
 

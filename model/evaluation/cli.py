@@ -1,4 +1,4 @@
-"""``worlddrive eval baselines``: the baseline table on the procedural benchmark's test split."""
+"""``worlddrive eval baselines``: the baseline table (PDMS or EPDMS) on a procedural benchmark split."""
 
 from __future__ import annotations
 
@@ -11,13 +11,37 @@ import time
 def register(cli) -> None:
     parser = cli.add_command(
         "baselines",
-        "PDM-score the baseline planners (expert, constant velocity, stand still, random anchor, "
-        "vocabulary oracle) on the procedural test split",
+        "PDM-score (NAVSIM v1) or EPDMS-score (NAVSIM v2) the baseline planners (expert, constant "
+        "velocity, stand still, random anchor, vocabulary oracle) on a procedural split",
         _baselines,
         group="eval",
     )
-    parser.add_argument("--samples", type=_positive, default=500, help="test samples to score (default 500)")
-    parser.add_argument("--split", choices=("train", "val", "test"), default="test")
+    parser.add_argument("--samples", type=_positive, default=500, help="samples to score (default 500)")
+    parser.add_argument(
+        "--split",
+        choices=("train", "val", "test", "hard"),
+        default="test",
+        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
+    )
+    parser.add_argument(
+        "--metric",
+        choices=("pdms", "epdms"),
+        default="pdms",
+        help="pdms: NAVSIM v1 table; epdms: NAVSIM v2 sub-scores and EPDMS, PDMS beside (default pdms)",
+    )
+    parser.add_argument(
+        "--traffic",
+        choices=("log", "reactive"),
+        default=None,
+        help="background traffic for EPDMS: log replay or reactive IDM (default: reactive on hard, else log)",
+    )
+    parser.add_argument(
+        "--stages",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
+    )
     parser.add_argument(
         "--vocabulary-samples",
         type=_positive,
@@ -57,6 +81,15 @@ def _baselines(args: argparse.Namespace) -> int:
     from model.evaluation.baselines import baseline_planners
     from model.evaluation.runner import evaluate, format_table
 
+    hard = args.split == "hard"
+    traffic = args.traffic or ("reactive" if hard and args.metric == "epdms" else "log")
+    stages = args.stages or (2 if hard and args.metric == "epdms" else 1)
+    if args.metric == "pdms" and (args.traffic == "reactive" or args.stages == 2):
+        print("--traffic reactive and --stages 2 need --metric epdms", file=sys.stderr)
+        return 2
+    if not hard and (traffic == "reactive" or stages == 2):
+        print("--traffic reactive and --stages 2 need --split hard", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     if args.vocabulary_samples < args.num_anchors:
         print(f"--vocabulary-samples must be at least --num-anchors ({args.num_anchors})", file=sys.stderr)
@@ -66,10 +99,21 @@ def _baselines(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     samples = list(iter_split(args.split, args.samples))
     generate_s = time.perf_counter() - t0
-    reports = evaluate(baseline_planners(anchors), samples)
+    columns = None
+    if args.metric == "epdms":
+        from model.evaluation.epdms import EPDMS_COLUMNS, epdms_scorer, evaluate_epdms
+
+        planners = baseline_planners(anchors, epdms_scorer(traffic == "reactive"))
+        reports = evaluate_epdms(planners, samples, reactive=traffic == "reactive", two_stage=stages == 2)
+        columns = EPDMS_COLUMNS
+    else:
+        reports = evaluate(baseline_planners(anchors), samples)
     if args.json:
         out = {
             "split": args.split,
+            "metric": args.metric,
+            "traffic": traffic,
+            "stages": stages,
             "samples": len(samples),
             "vocabulary_samples": args.vocabulary_samples,
             "num_anchors": len(anchors),
@@ -86,8 +130,15 @@ def _baselines(args: argparse.Namespace) -> int:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
-    print(format_table(reports))
+    if columns is None:
+        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+        print(format_table(reports))
+    else:
+        print(
+            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
+        )
+        print(format_table(reports, columns))
     print()
     print(
         f"{len(anchors)} anchors (k-means on {args.vocabulary_samples} train experts): {vocabulary_s:.1f} s"

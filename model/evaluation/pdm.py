@@ -346,11 +346,12 @@ def extended_comfort(states: np.ndarray, previous_states: np.ndarray) -> np.ndar
     """NAVSIM v2 two-frame extended comfort, (N,) in {0, 1}.
 
     ``previous_states`` (N or 1, T, 7) simulate the plan made ``PREVIOUS_FRAME_S`` earlier; the
-    signals (frame independent) are compared over the overlapping steps by their RMS difference.
+    signals (frame independent) of both plans' states over the overlapping steps are compared by the
+    RMS of their differences.
     """
     shift = int(round(PREVIOUS_FRAME_S / DT_S))
-    current = comfort_signals(states)[:, : states.shape[1] - shift]
-    previous = comfort_signals(previous_states)[:, shift:]
+    current = comfort_signals(states[:, : states.shape[1] - shift])
+    previous = comfort_signals(previous_states[:, shift:])
     rms = np.sqrt(np.mean((current - previous) ** 2, axis=1))  # (N, 4)
     bounds = np.array([EC_MAX_ACCEL_RMS, EC_MAX_JERK_RMS, EC_MAX_YAW_RATE_RMS, EC_MAX_YAW_ACCEL_RMS])
     return np.all(rms <= bounds, axis=-1).astype(np.float64)
@@ -657,8 +658,13 @@ class PDMScorer:
         lights = context.traffic_lights
         if lights is not None and len(lights):
             red = _horizon(lights.red, T0_INDEX, n_time)  # (L, T)
-            touching = convex_overlap(corners[:, :, None], lights.stop_lines[None, None])  # (N, T, L)
-            tlc[np.any(touching & red.T[None], axis=(1, 2))] = 0.0
+            line_center = lights.stop_lines.mean(1)  # (L, 2)
+            line_radius = np.linalg.norm(lights.stop_lines - line_center[:, None], axis=-1).max(1)
+            reach = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2 + line_radius + 1e-6
+            gap = np.linalg.norm(centers[:, :, None] - line_center[None, None], axis=-1)  # (N, T, L)
+            p, t, line = np.nonzero((gap <= reach[None, None]) & red.T[None])
+            touching = convex_overlap(corners[p, t], lights.stop_lines[line])
+            tlc[p[touching]] = 0.0
         metrics["tlc"] = tlc
         # LK: off the centreline by more than the limit for the whole horizon window, outside intersections
         deviation = road_map.route_distance(centers.reshape(-1, 2)).reshape(n, n_time)

@@ -63,7 +63,10 @@ class ReactiveTraffic:
         centers = np.concatenate([centers, np.repeat(centers[:, -1:], horizon - n_time, 1)], 1)
         paths = {lane: Path(points) for lane, points in self.lanes.items()}
         ego_s, ego_in = {}, {}
+        driving_lanes = {a.lane for a in self.agents if a.behaviour in ("idm", "brake")}
         for lane, path in paths.items():
+            if lane not in driving_lanes:
+                continue
             s, lateral = _locate(path, centers.reshape(-1, 2))
             ego_s[lane] = s.reshape(n, horizon)
             ego_in[lane] = (np.abs(lateral) < EGO_IN_LANE_M).reshape(n, horizon)

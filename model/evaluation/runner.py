@@ -61,11 +61,11 @@ def evaluate(
     return reports
 
 
-def format_table(reports: list[PlannerReport]) -> str:
-    """A NAVSIM-style table: sub-scores and PDMS in percent, averaged over samples."""
-    header = f"{'Planner':<20}" + "".join(f"{label:>8}" for _, label in TABLE_COLUMNS)
+def format_table(reports: list[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS) -> str:
+    """A NAVSIM-style table: sub-scores and PDMS (or ``columns``) in percent, averaged over samples."""
+    header = f"{'Planner':<20}" + "".join(f"{label:>8}" for _, label in columns)
     lines = [header, "-" * len(header)]
     for report in reports:
         means = report.means()
-        lines.append(f"{report.name:<20}" + "".join(f"{100 * means[key]:>8.1f}" for key, _ in TABLE_COLUMNS))
+        lines.append(f"{report.name:<20}" + "".join(f"{100 * means[key]:>8.1f}" for key, _ in columns))
     return "\n".join(lines)
