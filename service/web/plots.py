@@ -49,7 +49,7 @@ def bev_png(candidates: np.ndarray, rewards: np.ndarray, selected: int, scene: D
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(5.2, 5.6), dpi=100)
+    figure = Figure(figsize=(5.0, 6.0), dpi=100)
     axis = figure.add_subplot()
     colours = reward_colours(rewards)
     points = np.concatenate([candidates[..., :2].reshape(-1, 2), np.zeros((1, 2))])
@@ -98,7 +98,7 @@ def bev_png(candidates: np.ndarray, rewards: np.ndarray, selected: int, scene: D
     axis.set_xlabel("y (m, left +)")
     axis.set_ylabel("x (m, forward)")
     axis.set_title("candidates (bird's-eye view), coloured by reward", fontsize=10)
-    axis.legend(fontsize=7, loc="lower left", framealpha=0.85)
+    axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png")
