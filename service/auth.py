@@ -8,6 +8,7 @@ constant time and never logged. ``bearer_scheme`` documents the scheme in OpenAP
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 from collections.abc import Iterable
 
@@ -24,11 +25,12 @@ bearer_scheme = HTTPBearer(auto_error=False, description="an API key from WORLDD
 
 
 def key_matches(presented: str, keys: Iterable[SecretStr]) -> bool:
-    """True when ``presented`` equals one of ``keys``; compares every key in constant time."""
-    candidate = presented.encode()
+    """True when ``presented`` equals one of ``keys``. Every key is compared, as SHA-256 digests of
+    equal length, in constant time, so neither a key's content nor its length leaks through timing."""
+    candidate = hashlib.sha256(presented.encode()).digest()
     matched = False
     for key in keys:
-        matched |= hmac.compare_digest(candidate, key.get_secret_value().encode())
+        matched |= hmac.compare_digest(candidate, hashlib.sha256(key.get_secret_value().encode()).digest())
     return matched
 
 
