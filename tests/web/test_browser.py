@@ -149,3 +149,33 @@ def test_the_page_reports_api_errors(base_url: str, browser) -> None:
     wait.until(lambda d: "plan failed" in d.find_element(By.ID, "plan-status").text)
     text = browser.find_element(By.ID, "plan-status").text
     assert "422" in text and "ego_status.velocity" in text, text
+
+
+def test_upload_four_frames_and_plan(base_url: str, browser, tmp_path) -> None:
+    """The upload path: four files chosen (sorted by name, oldest first), the typed ego status, a plan
+    drawn on the uploaded current frame and in the BEV plot."""
+    paths = []
+    for index in range(4):
+        path = tmp_path / f"frame{index}.jpg"
+        pixels = np.full((180, 320, 3), (90 + 10 * index, 110, 130), np.uint8)
+        pixels[90:] = (70, 70, 70)  # a "road" below the horizon
+        Image.fromarray(pixels).save(path, "JPEG")
+        paths.append(str(path))
+    browser.get(base_url + "/")
+    wait = WebDriverWait(browser, 60, poll_frequency=0.2)
+    wait.until(lambda d: "loaded" in d.find_element(By.ID, "plan-status").text)
+    browser.find_element(By.ID, "frame-files").send_keys("\n".join(reversed(paths)))
+    wait.until(lambda d: "4 uploaded frames" in d.find_element(By.ID, "plan-status").text)
+    assert browser.execute_script("return document.querySelector('input[value=upload]').checked")
+    for field, value in (("vx", "5"), ("k", "3")):
+        element = browser.find_element(By.ID, field)
+        element.clear()
+        element.send_keys(value)
+    Select(browser.find_element(By.ID, "command")).select_by_visible_text("left")
+    browser.find_element(By.ID, "plan-button").click()
+    wait.until(lambda d: "planned: 3 candidates" in d.find_element(By.ID, "plan-status").text)
+    wait.until(lambda d: d.execute_script(
+        "const b = document.getElementById('bev-image'), c = document.getElementById('camera-image');"
+        "return b.complete && b.naturalWidth > 0 && c.complete && c.naturalWidth >= 512;"
+    ))  # fmt: skip
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#candidates tbody tr")) == 3
