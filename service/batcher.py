@@ -412,8 +412,3 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         if self.observer:
             self.observer.on_rejected(code)
         _send(item, None, Rejected(code, reason))
-
-
-def retry_after_seconds(estimate_s: float, floor: int = 1) -> int:
-    """A whole-second Retry-After for a backlog expected to clear in ``estimate_s``."""
-    return max(floor, math.ceil(estimate_s))
