@@ -8,8 +8,6 @@ stock module falls onto a slow path, this one is about 2x faster (dependencies.m
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -156,22 +154,3 @@ def init_normal(module: nn.Module, std: float = 0.02) -> None:
         elif isinstance(sub, nn.LayerNorm) and sub.elementwise_affine:
             nn.init.ones_(sub.weight)
             nn.init.zeros_(sub.bias)
-
-
-def log_softmax_probability(logits: torch.Tensor) -> torch.Tensor:
-    """log softmax over the last axis, in float32 (scores are combined in log space)."""
-    return torch.log_softmax(logits.float(), dim=-1)
-
-
-__all__ = [
-    "Attention",
-    "ConvMlp",
-    "DecoderLayer",
-    "Mlp",
-    "TransformerDecoder",
-    "head",
-    "init_normal",
-    "log_softmax_probability",
-    "sincos_2d",
-    "math",
-]

@@ -37,7 +37,6 @@ from model.vae import CogVideoXVAE, build_cogvideox_vae, load_pretrained_vae
 from model.vocabulary import TrajectoryVocabulary
 from model.world_model import (
     TrajectoryAwareDiT,
-    build_transformer,
     load_pretrained_scheduler_config,
     load_pretrained_transformer,
 )
@@ -444,4 +443,4 @@ class WorldDrive(nn.Module):
         return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
-__all__ = ["PlanOutput", "WorldDrive", "build_transformer"]
+__all__ = ["PlanOutput", "WorldDrive", "default_precision"]
