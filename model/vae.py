@@ -125,6 +125,10 @@ class CogVideoXVAE(nn.Module):
         batch, num_frames = frames.shape[:2]
         if num_frames != NUM_HISTORY_FRAMES:
             raise ValueError(f"expected {NUM_HISTORY_FRAMES} history frames, got {num_frames}")
+        if batch == 1 and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
+            # oneDNN's fp32 Conv3d takes a slow path at batch 1 on this CPU: encoding the row twice
+            # costs less (measured 21.8 ms for one row, 16.7 ms for two, 1 thread). Same values.
+            return self.encode_history(frames.expand(2, -1, -1, -1, -1), sample, generator)[:1]
         padding_moments, padding_cache = self._padding_state(frames)
         cache = _map_cache(padding_cache, lambda t: t.expand(batch, *t.shape[1:]))
         clip = frames.transpose(1, 2)  # (B, 3, 4, H, W)

@@ -45,13 +45,13 @@ MAX_TOP_K = 16
 
 
 def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
-    """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the VAE's
-    convolutions gain from bf16 autocast (AMX); the ``cpu`` preset's narrow (d = 128) planner and
-    rewarder are about 5x faster in fp32 than under autocast (weight casts and small-GEMM paths
-    dominate), while the paper widths favour bf16."""
+    """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the ``cpu`` preset
+    runs in fp32: at its widths (VAE 4-16 channels, d = 128) bf16 autocast is no faster for the VAE
+    at batch 1 and 2x slower from batch 2 up, and 5x slower for the planner and rewarder (weight
+    casts and small-GEMM paths dominate); the paper widths favour bf16 (AMX)."""
     if device.type == "cuda":
         return True, True
-    return True, preset != "cpu"
+    return (preset != "cpu", preset != "cpu")
 
 
 @dataclass
