@@ -297,21 +297,27 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
             agents.sizes[:, None, 1],
         )
         keep &= ~convex_overlap(ego_box[None], agent_box).any(axis=1)
+    # Agents the expert hits or gets a TTC violation from are removed from the world: in this
+    # scene's 4 s and in the centre follow-up's (the log goes on there: a human would not crash).
+    centre = scene(STAGE_TWO_OFFSET_STEPS, (0.0, 0.0), f"{HARD_SPLIT}-{index:07d}/stage2-0", True)
     scorer = PDMScorer()
     for _ in range(4):
-        context = ScorerContext(
-            first["road_map"],
-            agents.subset(keep),
-            np.asarray(first["status"].velocity),
-            np.asarray(first["status"].acceleration),
-        )
-        result = scorer.score(first["expert"], context)
-        if result.dac[0] < 1.0:
-            return None
-        if not result.offending_agents[0]:
+        offenders: set[int] = set()
+        for parts in (first, centre):
+            context = ScorerContext(
+                parts["road_map"],
+                parts["agents"].subset(keep),
+                np.asarray(parts["status"].velocity),
+                np.asarray(parts["status"].acceleration),
+            )
+            result = scorer.score(parts["expert"], context)
+            if result.dac[0] < 1.0:
+                return None
+            offenders |= result.offending_agents[0]
+        if not offenders:
             break
         kept_index = np.flatnonzero(keep)
-        keep[kept_index[sorted(result.offending_agents[0])]] = False
+        keep[kept_index[sorted(offenders)]] = False
     else:
         return None
     kept_names = [n for n, k in zip(names, keep, strict=True) if k]
@@ -397,7 +403,8 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
 
     follow_ups = []
     for j, offset in enumerate(STAGE_TWO_OFFSETS_M):
-        parts = scene(STAGE_TWO_OFFSET_STEPS, offset, f"{HARD_SPLIT}-{index:07d}/stage2-{j}", True)
+        token = f"{HARD_SPLIT}-{index:07d}/stage2-{j}"
+        parts = centre if offset == (0.0, 0.0) else scene(STAGE_TWO_OFFSET_STEPS, offset, token, True)
         start = poses_to_local(parts["origin"][None], first["origin"])[0]
         follow_ups.append((start, finish(parts, ())))
     sample = finish(first, tuple(follow_ups))
