@@ -1,4 +1,4 @@
-"""The NAVSIM v1 PDM score (PDMS), vectorised over a batch of candidate trajectories.
+"""The NAVSIM v1 PDM score (PDMS) and v2 extended score (EPDMS), vectorised over candidate trajectories.
 
 Follows ``navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py`` and
 ``pdm_comfort_metrics.py`` (NAVSIM v1.1):
