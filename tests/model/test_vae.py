@@ -19,6 +19,9 @@ def test_cached_padding_path_equals_full_clip_encoding():
     assert cached.shape == (2, 2, 16, 8, 16)
     torch.testing.assert_close(cached, full, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(cached_again, full, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # a single row (encoded as two identical rows on CPU in fp32) gives the same values
+        single = vae.encode_history(frames[1:])
+    torch.testing.assert_close(single[0], full[1], atol=1e-5, rtol=1e-4)
     # The zero-padding latent frame is the same for every input.
     torch.testing.assert_close(cached[0, 0], cached[1, 0])
     assert not torch.allclose(cached[0, 1], cached[1, 1])
