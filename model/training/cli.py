@@ -63,6 +63,8 @@ def register(cli) -> None:
         everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
     for phase in ("vae", "world-model", "planner", "rewarder"):
         _add_phase_knobs(everything, phase)
+    # The shipped CPU run: futures and rewarder candidates for the first 800 of the 3000 rows.
+    everything.set_defaults(future_samples=800, rewarder_samples=800)
 
     plan = cli.add_command(
         "plan",
@@ -179,6 +181,17 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
     elif phase == "rewarder":
         parser.add_argument(
             "--align-weight", type=float, default=1.0, help="L_align weight (0: trajectory only)"
+        )
+        parser.add_argument(
+            "--candidates-dir",
+            default=None,
+            help="prepared candidates to reuse (same frozen planner); default RUN_DIR/candidates",
+        )
+        parser.add_argument(
+            "--reinit",
+            dest="reinit_rewarder",
+            action="store_true",
+            help="draw fresh rewarder weights from --seed first (a second training seed)",
         )
 
 

@@ -37,6 +37,7 @@ class PhaseOptions:
     future_samples: int | None = None  # rows with future latents (world model); None: all
     rewarder_samples: int | None = None  # rows the rewarder's candidates are prepared for; None: all
     candidates_dir: str | None = None  # where the rewarder's candidates live; None: run_dir/candidates
+    reinit_rewarder: bool = False  # draw fresh rewarder weights from ``seed`` (a second training seed)
     vocabulary_samples: int = 4096
     anchors_cache_dir: str = "var/cache"  # shared with `worlddrive eval baselines`
     steps: int = 100
@@ -212,6 +213,12 @@ def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
             progress=options.progress,
         )
     barrier(context)
+    if options.reinit_rewarder:
+        from model.rewarder import FutureAwareRewarder
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(options.seed)
+            model.rewarder.load_state_dict(FutureAwareRewarder(model.config).state_dict())
     objective = RewarderObjective(model, latents, candidates_dir, options.align_weight)
     summary = _train(objective, options, context, "rewarder")
     return _finish(options, context, model, "rewarder", summary)

@@ -238,7 +238,7 @@ def format_report(report: dict) -> str:
         high = "inf" if b["distance_m"][1] is None else f"{b['distance_m'][1]:g}"
         lines.append(
             f"  distance {b['distance_m'][0]:g}-{high} m: {b['pairs']} pairs, "
-            f"mean cosine {b['mean_cosine']:.4f}"
+            f"mean cosine {b['mean_cosine']:.6f} (1 - cosine {1 - b['mean_cosine']:.2e})"
         )
     if motion["plot"]:
         lines.append(f"plot: {motion['plot']}")
