@@ -10,17 +10,19 @@ and each follow-up's start, normalised, and every sub-score and EPDMS is stage 1
 stage-2 mean (NAVSIM's two-stage aggregation). EC is not evaluated in stage 2 (1 there) nor for
 planners that cannot plan at the previous frame (privileged planners other than the expert log).
 
-``score_epdms`` is the per-sample entry point for planners outside the ``Planner`` interface.
+``score_epdms`` is the per-sample entry point for planners outside the ``Planner`` interface;
+``BatchPlanner`` wraps any ``list[AgentInput] -> (B, 8, 3)`` function (a trained model) as one.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.sample import DrivingSample
+from model.data.sample import AgentInput, DrivingSample
 from model.evaluation.baselines import Planner
 from model.evaluation.pdm import EPDMS_CONFIG, EPDMS_METRIC_NAMES, REACTIVE_EPDMS_CONFIG, PDMScorer
 from model.evaluation.runner import PlannerReport
@@ -40,6 +42,21 @@ EPDMS_COLUMNS = (
     ("pdms", "PDMS"),
 )
 STAGE_TWO_KERNEL_VARIANCE = 0.1
+
+
+class BatchPlanner(Planner):
+    """A planner from a function of AgentInputs (current, previous-frame and follow-up inputs alike:
+    each yields its own history frames via ``camera_frames`` and its own ``ego_status``)."""
+
+    def __init__(self, name: str, plan_inputs: Callable[[list[AgentInput]], np.ndarray]) -> None:
+        self.name = name
+        self._plan_inputs = plan_inputs
+
+    def plan(self, agent_input: AgentInput, sample: DrivingSample | None = None) -> np.ndarray:
+        return np.asarray(self._plan_inputs([agent_input]))[0]
+
+    def plan_batch(self, inputs: list[AgentInput], samples: list[DrivingSample] | None = None) -> np.ndarray:
+        return np.asarray(self._plan_inputs(inputs), dtype=np.float64)
 
 
 def epdms_scorer(reactive: bool = False) -> PDMScorer:
@@ -158,6 +175,7 @@ def evaluate_epdms(
 
 
 __all__ = [
+    "BatchPlanner",
     "EPDMS_COLUMNS",
     "EPDMS_METRIC_NAMES",
     "EPDMSReport",

@@ -9,6 +9,7 @@ from model.data.generate import make_sample
 from model.evaluation.baselines import ConstantVelocityPlanner, ExpertPlanner, StandStillPlanner
 from model.evaluation.epdms import (
     EPDMS_COLUMNS,
+    BatchPlanner,
     epdms_scorer,
     evaluate_epdms,
     score_epdms,
@@ -63,6 +64,18 @@ def test_runner_on_the_hard_split(hard):
     assert "EPDMS" in table and "TLC" in table and "expert" in table
     with pytest.raises(ValueError, match="follow-up"):
         evaluate_epdms([ExpertPlanner()], [make_sample("test", 0)], two_stage=True)
+
+
+def test_a_plan_function_is_evaluated_like_a_planner(hard):
+    # A function of AgentInputs (how a trained model plugs in): constant velocity from ego status.
+    def constant_velocity(inputs):
+        t = 0.5 * np.arange(1, 9)
+        return np.stack([np.stack([i.ego_status.velocity[0] * t, 0 * t, 0 * t], -1) for i in inputs])
+
+    wrapped, reference = evaluate_epdms(
+        [BatchPlanner("cv_function", constant_velocity), ConstantVelocityPlanner()], hard[:1], reactive=True
+    )
+    assert wrapped.name == "cv_function" and wrapped.rows == reference.rows
 
 
 def test_eval_baselines_cli_epdms_json(tmp_path, capsys):
