@@ -17,7 +17,7 @@ DEFAULT_RUN_ROOT = "runs/curriculum"
 PHASE_DEFAULTS = {
     "vae": (150, 2, 1e-3),
     "world-model": (200, 8, 5e-4),
-    "planner": (250, 16, 5e-4),
+    "planner": (400, 16, 2e-3),
     "rewarder": (200, 16, 3e-4),
 }
 PHASE_HELP = {
@@ -63,6 +63,9 @@ def register(cli) -> None:
         everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
     for phase in ("vae", "world-model", "planner", "rewarder"):
         _add_phase_knobs(everything, phase)
+    everything.add_argument(
+        "--planner-warmup-steps", type=int, default=20, help="planner LR warm-up (default 20)"
+    )
     # The shipped CPU run: futures and rewarder candidates for the first 800 of the 3000 rows.
     everything.set_defaults(future_samples=800, rewarder_samples=800)
 
@@ -224,6 +227,7 @@ def _train_all(args: argparse.Namespace) -> int:
         vae=(args.vae_steps, args.vae_batch, PHASE_DEFAULTS["vae"][2]),
         world_model=(args.world_model_steps, args.world_model_batch, PHASE_DEFAULTS["world-model"][2]),
         planner=(args.planner_steps, args.planner_batch, PHASE_DEFAULTS["planner"][2]),
+        planner_warmup=args.planner_warmup_steps,
         rewarder=(args.rewarder_steps, args.rewarder_batch, PHASE_DEFAULTS["rewarder"][2]),
     )
     base = _options(args, out=args.out, run_dir=args.run_root)

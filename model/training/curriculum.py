@@ -245,8 +245,9 @@ class CurriculumPlan:
 
     vae: tuple[int, int, float] = (150, 2, 1e-3)
     world_model: tuple[int, int, float] = (200, 8, 5e-4)
-    planner: tuple[int, int, float] = (250, 16, 5e-4)
+    planner: tuple[int, int, float] = (400, 16, 2e-3)
     rewarder: tuple[int, int, float] = (200, 16, 3e-4)
+    planner_warmup: int = 20  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
 
 
 def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root: str) -> dict[str, dict]:
@@ -266,8 +267,10 @@ def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root:
                 continue
             count, batch, lr = steps[phase]
             phase_out = out if phase == "rewarder" else str(Path(run_root) / phase / "checkpoint")
+            warmup = plan.planner_warmup if phase == "planner" else base.warmup_steps
             options = replace(
                 base,
+                warmup_steps=warmup,
                 init=init,
                 out=phase_out,
                 run_dir=str(Path(run_root) / phase),
