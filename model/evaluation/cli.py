@@ -79,16 +79,13 @@ def _baselines(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
+    from model.evaluation.epdms import epdms_mode
     from model.evaluation.runner import evaluate, format_table
 
-    hard = args.split == "hard"
-    traffic = args.traffic or ("reactive" if hard and args.metric == "epdms" else "log")
-    stages = args.stages or (2 if hard and args.metric == "epdms" else 1)
-    if args.metric == "pdms" and (args.traffic == "reactive" or args.stages == 2):
-        print("--traffic reactive and --stages 2 need --metric epdms", file=sys.stderr)
-        return 2
-    if not hard and (traffic == "reactive" or stages == 2):
-        print("--traffic reactive and --stages 2 need --split hard", file=sys.stderr)
+    try:
+        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
+    except ValueError as error:
+        print(error, file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     if args.vocabulary_samples < args.num_anchors:
@@ -101,10 +98,11 @@ def _baselines(args: argparse.Namespace) -> int:
     generate_s = time.perf_counter() - t0
     columns = None
     if args.metric == "epdms":
-        from model.evaluation.epdms import EPDMS_COLUMNS, epdms_scorer, evaluate_epdms
+        from model.evaluation.epdms import EPDMS_COLUMNS, evaluate_baselines_epdms
 
-        planners = baseline_planners(anchors, epdms_scorer(traffic == "reactive"))
-        reports = evaluate_epdms(planners, samples, reactive=traffic == "reactive", two_stage=stages == 2)
+        reports = evaluate_baselines_epdms(
+            anchors, samples, reactive=traffic == "reactive", two_stage=stages == 2
+        )
         columns = EPDMS_COLUMNS
     else:
         reports = evaluate(baseline_planners(anchors), samples)

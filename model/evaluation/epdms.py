@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.data.sample import AgentInput, DrivingSample
-from model.evaluation.baselines import Planner
+from model.evaluation.baselines import Planner, baseline_planners
 from model.evaluation.pdm import EPDMS_CONFIG, EPDMS_METRIC_NAMES, REACTIVE_EPDMS_CONFIG, PDMScorer
 from model.evaluation.runner import PlannerReport
 from model.types import validate_trajectory
@@ -62,6 +62,28 @@ class BatchPlanner(Planner):
 def epdms_scorer(reactive: bool = False) -> PDMScorer:
     """The EPDMS scorer, with reactive IDM traffic or log replay."""
     return PDMScorer(REACTIVE_EPDMS_CONFIG if reactive else EPDMS_CONFIG)
+
+
+def epdms_mode(split: str, metric: str, traffic: str | None, stages: int | None) -> tuple[str, int]:
+    """The (traffic, stages) a ``--split/--metric/--traffic/--stages`` choice means: reactive traffic
+    and two stages by default on the hard split with EPDMS, log replay and one stage otherwise.
+    Raises ValueError (a message for the command line) for combinations that cannot be scored."""
+    hard = split == "hard"
+    resolved_traffic = traffic or ("reactive" if hard and metric == "epdms" else "log")
+    resolved_stages = stages or (2 if hard and metric == "epdms" else 1)
+    if metric == "pdms" and (traffic == "reactive" or stages == 2):
+        raise ValueError("--traffic reactive and --stages 2 need --metric epdms")
+    if not hard and (resolved_traffic == "reactive" or resolved_stages == 2):
+        raise ValueError("--traffic reactive and --stages 2 need --split hard")
+    return resolved_traffic, resolved_stages
+
+
+def evaluate_baselines_epdms(
+    anchors: np.ndarray, samples: list[DrivingSample], reactive: bool = False, two_stage: bool = False
+) -> list[EPDMSReport]:
+    """EPDMS reports of the benchmark's baseline planners (the oracle ranks anchors by EPDMS)."""
+    planners = baseline_planners(anchors, epdms_scorer(reactive))
+    return evaluate_epdms(planners, samples, reactive=reactive, two_stage=two_stage)
 
 
 def stage_two_weights(endpoint: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -179,7 +201,9 @@ __all__ = [
     "EPDMS_COLUMNS",
     "EPDMS_METRIC_NAMES",
     "EPDMSReport",
+    "epdms_mode",
     "epdms_scorer",
+    "evaluate_baselines_epdms",
     "evaluate_epdms",
     "score_epdms",
     "stage_two_weights",

@@ -71,14 +71,46 @@ def register(cli) -> None:
 
     plan = cli.add_command(
         "plan",
-        "PDM-score a trained checkpoint on the test split (NAVSIM table) beside the baselines",
+        "PDM-score (NAVSIM v1) or EPDMS-score (NAVSIM v2) a trained checkpoint on a procedural split "
+        "beside the baselines",
         _eval_plan,
         group="eval",
     )
     plan.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
-    plan.add_argument("--split", choices=("train", "val", "test"), default="test")
-    plan.add_argument("--top-k", type=_positive, nargs="+", default=[1, 3, 5, 10], help="rewarder Top-K rows")
+    plan.add_argument(
+        "--split",
+        choices=("train", "val", "test", "hard"),
+        default="test",
+        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
+    )
+    plan.add_argument(
+        "--metric",
+        choices=("pdms", "epdms"),
+        default="pdms",
+        help="pdms: NAVSIM v1 table; epdms: NAVSIM v2 sub-scores and EPDMS, PDMS beside (default pdms)",
+    )
+    plan.add_argument(
+        "--traffic",
+        choices=("log", "reactive"),
+        default=None,
+        help="background traffic for EPDMS: log replay or reactive IDM (default: reactive on hard, else log)",
+    )
+    plan.add_argument(
+        "--stages",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
+    )
+    plan.add_argument(
+        "--top-k",
+        type=_positive,
+        nargs="+",
+        default=None,
+        help="rewarder Top-K rows (default: 1 3 5 10 for pdms; the served K for epdms); the served K is "
+        "always scored",
+    )
     plan.add_argument(
         "--compare",
         action="append",
@@ -243,10 +275,24 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.runner import evaluate
-    from model.training.evaluate_plan import evaluate_model, format_reports, gap_closed, table_rows
+    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms
+    from model.evaluation.runner import TABLE_COLUMNS, evaluate
+    from model.training.evaluate_plan import (
+        evaluate_model,
+        evaluate_model_epdms,
+        format_reports,
+        gap_closed,
+        table_rows,
+    )
     from model.worlddrive import WorldDrive
 
+    try:
+        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
+    except ValueError as error:
+        print(error, file=sys.stderr)
+        return 2
+    epdms = args.metric == "epdms"
+    reactive, two_stage = traffic == "reactive", stages == 2
     torch.set_num_threads(args.threads)
     checkpoints = {"worlddrive": args.checkpoint}
     for entry in args.compare:
@@ -256,25 +302,40 @@ def _eval_plan(args: argparse.Namespace) -> int:
             return 2
         checkpoints[name] = path
     samples = list(iter_split(args.split, args.samples))
+    top_ks = args.top_k or ([] if epdms else [1, 3, 5, 10])
     evaluations = []
     served_k = None
     for name, path in checkpoints.items():
         model = WorldDrive.from_pretrained(path)
         served_k = model.config.topk if served_k is None else served_k
-        evaluations.append(evaluate_model(model, samples, tuple(sorted({*args.top_k, served_k})), name=name))
+        ks = tuple(sorted({*top_ks, served_k}))
+        if epdms:
+            evaluation = evaluate_model_epdms(
+                model, samples, ks, name, reactive=reactive, two_stage=two_stage
+            )
+        else:
+            evaluation = evaluate_model(model, samples, ks, name=name)
+        evaluations.append(evaluation)
     baselines = []
     if not args.no_baselines:
         anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
-        baselines = evaluate(baseline_planners(anchors), samples)
+        if epdms:
+            baselines = evaluate_baselines_epdms(anchors, samples, reactive=reactive, two_stage=two_stage)
+        else:
+            baselines = evaluate(baseline_planners(anchors), samples)
     reports = [r for e in evaluations for r in e.reports.values()] + baselines
-    means = {r.name: r.means()["pdms"] for r in reports}
+    means = {r.name: r.means()[args.metric] for r in reports}
     main = evaluations[0]
-    served = f"worlddrive: rewarder top-{served_k}"  # what the service runs (k = config.topk)
+    # what the service runs (k = config.topk); k = 1 is the planner alone
+    served = "worlddrive: planner" if served_k == 1 and epdms else f"worlddrive: rewarder top-{served_k}"
     gap = None
     if baselines and served in means:
         gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
     out = {
         "split": args.split,
+        "metric": args.metric,
+        "traffic": traffic,
+        "stages": stages,
         "samples": len(samples),
         "checkpoints": checkpoints,
         "rows": table_rows(reports),
@@ -287,10 +348,18 @@ def _eval_plan(args: argparse.Namespace) -> int:
         json.dump(out, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
-    print(format_reports(reports))
+    if epdms:
+        print(
+            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
+        )
+    else:
+        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+    print(format_reports(reports, EPDMS_COLUMNS if epdms else TABLE_COLUMNS))
     if gap is not None:
-        print(f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert PDMS gap")
+        print(
+            f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert {args.metric.upper()} gap"
+        )
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
     return 0
 

@@ -11,17 +11,24 @@ table is then a choice among them:
 - ``oracle best-of-6``: the candidate with the best true PDMS among the first 6 (privileged).
 
 The benchmark's baselines (expert, constant velocity, ...) are scored beside it on the same samples.
+
+``evaluate_model_epdms`` scores the model with NAVSIM v2 EPDMS instead (``model.evaluation.epdms``):
+the model plans at the current frame, at the previous frame (for extended comfort) and, two-stage
+on the hard split, in every follow-up scene; rows are the planner alone (k = 1) and the rewarder's
+choice among the top K.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from model.data.sample import DrivingSample
+from model.data.sample import AgentInput, DrivingSample
+from model.evaluation.epdms import BatchPlanner, evaluate_epdms
 from model.evaluation.pdm import PDMScorer
 from model.evaluation.runner import TABLE_COLUMNS, PlannerReport
 from model.worlddrive import WorldDrive
@@ -43,17 +50,48 @@ class PlanEvaluation:
         return {key: report.means() for key, report in self.reports.items()}
 
 
-def model_inputs(model: WorldDrive, samples: list[DrivingSample]) -> tuple[torch.Tensor, torch.Tensor]:
+def agent_input_tensors(model: WorldDrive, inputs: list[AgentInput]) -> tuple[torch.Tensor, torch.Tensor]:
     """History frames at planner size (as the service prepares them) and ego-status vectors."""
     height, width = model.planner_image_size
     frames = torch.stack(
-        [
-            model.prepare_frames(list(s.agent_input().camera_frames(height, width)), (height, width))
-            for s in samples
-        ]
+        [model.prepare_frames(list(i.camera_frames(height, width)), (height, width)) for i in inputs]
     )
-    ego = torch.from_numpy(np.stack([s.ego_status.to_vector() for s in samples]).astype(np.float32))
+    ego = torch.from_numpy(np.stack([i.ego_status.to_vector() for i in inputs]).astype(np.float32))
     return frames, ego
+
+
+def model_inputs(model: WorldDrive, samples: list[DrivingSample]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``agent_input_tensors`` of each sample's current frame."""
+    return agent_input_tensors(model, [s.agent_input() for s in samples])
+
+
+def plan_function(model: WorldDrive, k: int) -> Callable[[list[AgentInput]], np.ndarray]:
+    """AgentInputs -> (B, 8, 3) float64: the rewarder's choice among the planner's top ``k``."""
+
+    def plan_inputs(inputs: list[AgentInput]) -> np.ndarray:
+        frames, ego = agent_input_tensors(model, inputs)
+        return model.plan(frames, ego, k=k).selected_trajectories.double().numpy()
+
+    return plan_inputs
+
+
+def evaluate_model_epdms(
+    model: WorldDrive,
+    samples: list[DrivingSample],
+    top_ks: tuple[int, ...] = (5,),
+    name: str = "worlddrive",
+    reactive: bool = False,
+    two_stage: bool = False,
+) -> PlanEvaluation:
+    """EPDMS rows of ``model`` on ``samples``: ``planner`` (k = 1) and ``rewarder top-K`` per K > 1."""
+    model.eval()
+    variants = {"planner": 1, **{f"rewarder top-{k}": k for k in top_ks if k > 1}}
+    planners = [BatchPlanner(f"{name}: {v}", plan_function(model, k)) for v, k in variants.items()]
+    reports = evaluate_epdms(planners, samples, reactive=reactive, two_stage=two_stage)
+    evaluation = PlanEvaluation(name, dict(zip(variants, reports, strict=True)))
+    evaluation.plan_seconds = sum(r.plan_seconds for r in reports)
+    evaluation.score_seconds = sum(r.score_seconds for r in reports)
+    return evaluation
 
 
 def evaluate_model(
@@ -98,29 +136,33 @@ def gap_closed(pdms: float, constant_velocity: float, expert: float) -> float:
     return float("nan") if abs(gap) < 1e-12 else (pdms - constant_velocity) / gap
 
 
-def format_reports(reports: list[PlannerReport]) -> str:
-    """The NAVSIM-style table (sub-scores and PDMS in %), with a name column as wide as needed."""
+def format_reports(reports: list[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS) -> str:
+    """The NAVSIM-style table (sub-scores and PDMS, or ``columns``, in %), with a name column as wide
+    as needed."""
     width = max([len("Planner"), *(len(r.name) for r in reports)]) + 2
-    header = f"{'Planner':<{width}}" + "".join(f"{label:>8}" for _, label in TABLE_COLUMNS)
+    header = f"{'Planner':<{width}}" + "".join(f"{label:>8}" for _, label in columns)
     lines = [header, "-" * len(header)]
     for report in reports:
         means = report.means()
-        cells = "".join(f"{100 * means[key]:>8.1f}" for key, _ in TABLE_COLUMNS)
+        cells = "".join(f"{100 * means[key]:>8.1f}" for key, _ in columns)
         lines.append(f"{report.name:<{width}}{cells}")
     return "\n".join(lines)
 
 
 def table_rows(reports: list[PlannerReport]) -> list[dict[str, float | str]]:
-    """JSON-ready rows: name plus sub-scores and PDMS as fractions."""
+    """JSON-ready rows: name plus sub-scores and PDMS (or EPDMS) as fractions."""
     return [{"planner": r.name, **r.means()} for r in reports]
 
 
 __all__ = [
     "TABLE_COLUMNS",
     "PlanEvaluation",
+    "agent_input_tensors",
     "evaluate_model",
+    "evaluate_model_epdms",
     "format_reports",
     "gap_closed",
     "model_inputs",
+    "plan_function",
     "table_rows",
 ]
