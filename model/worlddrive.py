@@ -375,9 +375,14 @@ class WorldDrive(nn.Module):
     ) -> torch.Tensor:
         """History frames at world-model size and trajectories -> future latents (B, 3, 16, h, w).
 
-        The VAE runs row by row (bf16 kernels round differently at other batch sizes), the DiT batched.
+        The DiT runs batched. The VAE runs batched in fp32 (rows then differ from single calls by float
+        rounding only, at most one uint8 level after decoding) and row by row under bf16 autocast, whose
+        kernels round differently at other batch sizes.
         """
-        adapted = torch.cat([self.encode_history(row[None]) for row in frames])
+        if self.vae.autocast_bf16:
+            adapted = torch.cat([self.encode_history(row[None]) for row in frames])
+        else:
+            adapted = self.encode_history(frames)
         with self._autocast():
             tokens = self.trajectory_tokens(trajectories)
             return self.world_model.generate(
@@ -416,8 +421,11 @@ class WorldDrive(nn.Module):
         latents = self.generate_latents(
             frames, trajectories.to(self.device, torch.float32), steps, seed, on_step, sampler
         )
-        # (B, 9, 3, H, W) in [-1, 1]; row by row so a batched call equals single calls.
-        video = torch.cat([self.vae.decode(row[None]) for row in latents])
+        # (B, 9, 3, H, W) in [-1, 1]; row by row under bf16 (see generate_latents), else batched.
+        if self.vae.decode_bf16:
+            video = torch.cat([self.vae.decode(row[None]) for row in latents])
+        else:
+            video = self.vae.decode(latents)
         pixels = ((video + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
         return pixels.permute(0, 1, 3, 4, 2).contiguous().cpu()
 
