@@ -17,31 +17,7 @@ def register(cli) -> None:
         group="eval",
     )
     parser.add_argument("--samples", type=_positive, default=500, help="samples to score (default 500)")
-    parser.add_argument(
-        "--split",
-        choices=("train", "val", "test", "hard"),
-        default="test",
-        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
-    )
-    parser.add_argument(
-        "--metric",
-        choices=("pdms", "epdms"),
-        default="pdms",
-        help="pdms: NAVSIM v1 table; epdms: NAVSIM v2 sub-scores and EPDMS, PDMS beside (default pdms)",
-    )
-    parser.add_argument(
-        "--traffic",
-        choices=("log", "reactive"),
-        default=None,
-        help="background traffic for EPDMS: log replay or reactive IDM (default: reactive on hard, else log)",
-    )
-    parser.add_argument(
-        "--stages",
-        type=int,
-        choices=(1, 2),
-        default=None,
-        help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
-    )
+    add_scoring_arguments(parser)
     parser.add_argument(
         "--vocabulary-samples",
         type=_positive,
@@ -214,3 +190,33 @@ def _bench_data(args: argparse.Namespace) -> int:
             f"{labels.get(key, key):<18}{row['mean_ms']:>10.1f}{row['p90_ms']:>10.1f}{row['total_s']:>10.1f}"
         )
     return 0
+
+
+def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--split``, ``--metric``, ``--traffic`` and ``--stages``: how a planner is scored (shared by
+    ``eval baselines`` and ``eval plan``; resolve them with :func:`model.evaluation.epdms.epdms_mode`)."""
+    parser.add_argument(
+        "--split",
+        choices=("train", "val", "test", "hard"),
+        default="test",
+        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
+    )
+    parser.add_argument(
+        "--metric",
+        choices=("pdms", "epdms"),
+        default="pdms",
+        help="pdms: NAVSIM v1 table; epdms: NAVSIM v2 sub-scores and EPDMS, PDMS beside (default pdms)",
+    )
+    parser.add_argument(
+        "--traffic",
+        choices=("log", "reactive"),
+        default=None,
+        help="background traffic for EPDMS: log replay or reactive IDM (default: reactive on hard, else log)",
+    )
+    parser.add_argument(
+        "--stages",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
+    )

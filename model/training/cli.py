@@ -10,6 +10,8 @@ import argparse
 import json
 import sys
 
+from model.evaluation.cli import add_scoring_arguments
+
 DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
@@ -78,31 +80,7 @@ def register(cli) -> None:
     )
     plan.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
-    plan.add_argument(
-        "--split",
-        choices=("train", "val", "test", "hard"),
-        default="test",
-        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
-    )
-    plan.add_argument(
-        "--metric",
-        choices=("pdms", "epdms"),
-        default="pdms",
-        help="pdms: NAVSIM v1 table; epdms: NAVSIM v2 sub-scores and EPDMS, PDMS beside (default pdms)",
-    )
-    plan.add_argument(
-        "--traffic",
-        choices=("log", "reactive"),
-        default=None,
-        help="background traffic for EPDMS: log replay or reactive IDM (default: reactive on hard, else log)",
-    )
-    plan.add_argument(
-        "--stages",
-        type=int,
-        choices=(1, 2),
-        default=None,
-        help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
-    )
+    add_scoring_arguments(plan)
     plan.add_argument(
         "--top-k",
         type=_positive,
