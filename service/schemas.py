@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from model.types import DRIVING_COMMANDS, NUM_HISTORY_FRAMES, NUM_POSES, EgoStatus, InvalidInputError
 from service.settings import MAX_K
+from service.uploads import FRAMES_PART_SCHEMA
 
 DrivingCommand = Literal["left", "straight", "right", "unknown"]
 assert tuple(DrivingCommand.__args__) == DRIVING_COMMANDS  # type: ignore[attr-defined]
@@ -56,14 +57,7 @@ MULTIPART_SCHEMA: dict[str, object] = {
     "type": "object",
     "required": ["frames", "ego_status"],
     "properties": {
-        "frames": {
-            "type": "array",
-            "items": {"type": "string", "format": "binary"},
-            "minItems": NUM_HISTORY_FRAMES,
-            "maxItems": NUM_HISTORY_FRAMES,
-            "description": "four JPEG or PNG files, oldest first (t = -1.5, -1.0, -0.5, 0 s); "
-            "any size, resized to the model's resolution",
-        },
+        "frames": FRAMES_PART_SCHEMA,
         "ego_status": {
             "type": "string",
             "description": 'JSON: {"velocity": [vx, vy], "acceleration": [ax, ay], '

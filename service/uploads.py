@@ -25,12 +25,23 @@ from starlette.datastructures import FormData, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
 
+from model.types import NUM_HISTORY_FRAMES
 from service.errors import ApiError, invalid_input
 
 JPEG_SIGNATURE = b"\xff\xd8\xff"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MULTIPART = "multipart/form-data"
 JSON = "application/json"
+
+# The OpenAPI schema of the multipart ``frames`` part, shared by /plan and /simulate.
+FRAMES_PART_SCHEMA: dict[str, object] = {
+    "type": "array",
+    "items": {"type": "string", "format": "binary"},
+    "minItems": NUM_HISTORY_FRAMES,
+    "maxItems": NUM_HISTORY_FRAMES,
+    "description": "four JPEG or PNG files, oldest first (t = -1.5, -1.0, -0.5, 0 s); "
+    "any size, resized to the model's resolution",
+}
 
 
 def media_type(request: Request) -> str:

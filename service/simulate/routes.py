@@ -25,6 +25,7 @@ from service.errors import ApiError, error_responses, invalid_input
 from service.simulate.component import SimulationJobs
 from service.simulate.schemas import SimulationJobPublic, SimulationJobsPublic, job_public
 from service.uploads import (
+    FRAMES_PART_SCHEMA,
     JSON,
     MULTIPART,
     decode_base64,
@@ -48,13 +49,7 @@ _MULTIPART_SCHEMA: dict[str, object] = {
     "type": "object",
     "required": ["frames", "trajectory"],
     "properties": {
-        "frames": {
-            "type": "array",
-            "items": {"type": "string", "format": "binary"},
-            "minItems": NUM_HISTORY_FRAMES,
-            "maxItems": NUM_HISTORY_FRAMES,
-            "description": "four JPEG or PNG files, oldest first (t = -1.5, -1.0, -0.5, 0 s); any size",
-        },
+        "frames": FRAMES_PART_SCHEMA,
         "trajectory": {
             "type": "string",
             "description": f"JSON: {NUM_POSES} poses [x, y, heading] (m, m, rad; ego frame; 0.5 s apart)",
