@@ -45,8 +45,8 @@ def example_frames(height: int = 256, width: int = 512, seed: int = 0) -> list[b
     return frames
 
 
-def multipart_plan_body(frames: Sequence[bytes], ego_status: dict, k: int) -> tuple[bytes, str]:
-    """A multipart/form-data ``/plan`` body and its Content-Type."""
+def multipart_body(frames: Sequence[bytes], fields: dict[str, str]) -> tuple[bytes, str]:
+    """A multipart/form-data body of JPEG ``frames`` parts then plain ``fields``, and its Content-Type."""
     boundary = uuid.uuid4().hex
     out = io.BytesIO()
     for index, frame in enumerate(frames):
@@ -56,12 +56,17 @@ def multipart_plan_body(frames: Sequence[bytes], ego_status: dict, k: int) -> tu
         )
         out.write(frame)
         out.write(b"\r\n")
-    for name, value in (("ego_status", json.dumps(ego_status)), ("k", str(k))):
+    for name, value in fields.items():
         out.write(
             f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
         )
     out.write(f"--{boundary}--\r\n".encode())
     return out.getvalue(), f"multipart/form-data; boundary={boundary}"
+
+
+def multipart_plan_body(frames: Sequence[bytes], ego_status: dict, k: int) -> tuple[bytes, str]:
+    """A multipart/form-data ``/plan`` body and its Content-Type."""
+    return multipart_body(frames, {"ego_status": json.dumps(ego_status), "k": str(k)})
 
 
 def http_request(url: str, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> bytes:

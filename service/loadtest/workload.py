@@ -7,15 +7,13 @@ generator spends its time sending, not encoding.
 
 from __future__ import annotations
 
-import io
 import json
-import uuid
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from service.loadgen import multipart_plan_body
+from service.loadgen import multipart_body, multipart_plan_body
 
 DEFAULT_SPLIT = "test"
 
@@ -57,26 +55,12 @@ def multipart_simulate_body(
     frames: list[bytes], trajectory: np.ndarray, steps: int | None, seed: int | None
 ) -> tuple[bytes, str]:
     """A multipart/form-data ``/simulate`` body and its Content-Type."""
-    boundary = uuid.uuid4().hex
-    out = io.BytesIO()
-    for index, frame in enumerate(frames):
-        out.write(
-            f'--{boundary}\r\nContent-Disposition: form-data; name="frames"; filename="f{index}.jpg"\r\n'
-            "Content-Type: image/jpeg\r\n\r\n".encode()
-        )
-        out.write(frame)
-        out.write(b"\r\n")
     fields = {"trajectory": json.dumps(np.round(np.asarray(trajectory, dtype=float), 4).tolist())}
     if steps is not None:
         fields["steps"] = str(steps)
     if seed is not None:
         fields["seed"] = str(seed)
-    for name, value in fields.items():
-        out.write(
-            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
-        )
-    out.write(f"--{boundary}--\r\n".encode())
-    return out.getvalue(), f"multipart/form-data; boundary={boundary}"
+    return multipart_body(frames, fields)
 
 
 def ego_status_json(sample) -> dict[str, object]:
