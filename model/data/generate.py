@@ -287,6 +287,24 @@ def _run_to_poses(path: Path, run: PathRun) -> tuple[np.ndarray, np.ndarray]:
     return poses, velocity
 
 
+def _agent_tracks(traffic, paths: dict, runs: dict[str, PathRun], origin: np.ndarray, window=slice(None)):
+    """Every background vehicle's run over the timeline ``window``, in the ego frame at ``origin``."""
+    names = list(traffic.meta)
+    if not names:
+        return AgentTracks.empty()
+    tracks = [_run_to_poses(paths[traffic.meta[n]["path"]], runs[n]) for n in names]
+    poses = poses_to_local(np.stack([t[0][window] for t in tracks]), origin)
+    velocities = np.einsum("ij,atj->ati", rotation(-origin[2]), np.stack([t[1][window] for t in tracks]))
+    return AgentTracks(
+        ids=tuple(names),
+        kinds=tuple(traffic.meta[n]["kind"] for n in names),
+        poses=poses,
+        velocities=velocities,
+        sizes=np.stack([traffic.meta[n]["size"] for n in names]),
+        colors=np.stack([traffic.meta[n]["color"] for n in names]).astype(np.uint8),
+    )
+
+
 def _reference(
     route: Path,
     s_t0: float,
@@ -356,23 +374,8 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
     ego_poses = poses_to_local(ego_global, origin)
     road_map = built.road_map.transformed(origin)
 
-    names = [n for n in traffic.meta]
-    if names:
-        tracks = [_run_to_poses(paths[traffic.meta[n]["path"]], runs[n]) for n in names]
-        agent_poses, agent_vel = [t[0] for t in tracks], [t[1] for t in tracks]
-        poses_local = poses_to_local(np.stack(agent_poses), origin)
-        rot = rotation(-origin[2])
-        vel_local = np.einsum("ij,atj->ati", rot, np.stack(agent_vel))
-        agents = AgentTracks(
-            ids=tuple(names),
-            kinds=tuple(traffic.meta[n]["kind"] for n in names),
-            poses=poses_local,
-            velocities=vel_local,
-            sizes=np.stack([traffic.meta[n]["size"] for n in names]),
-            colors=np.stack([traffic.meta[n]["color"] for n in names]).astype(np.uint8),
-        )
-    else:
-        agents = AgentTracks.empty()
+    names = list(traffic.meta)
+    agents = _agent_tracks(traffic, paths, runs, origin)
 
     # Ego status at t = 0 (ego frame): speed along the heading, lateral acceleration v^2 kappa.
     run = runs["ego"]

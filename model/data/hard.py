@@ -24,7 +24,6 @@ from model.data.agents import (
     T0_INDEX,
     TIMELINE_START_S,
     TIMELINE_STEPS,
-    AgentTracks,
     IDMParams,
     PathRun,
     Vehicle,
@@ -34,6 +33,7 @@ from model.data.agents import (
 from model.data.camera import SceneCamera
 from model.data.generate import (
     WARMUP_S,
+    _agent_tracks,
     _populate,
     _reference,
     _run_to_poses,
@@ -239,20 +239,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
         ego_poses = poses_to_local(ego_global, origin)
         road_map = map_frame.transformed(origin)
         lights = lights_map.window(origin_step, TIMELINE_STEPS).transformed(origin)
-        if names:
-            tracks = [_run_to_poses(paths[traffic.meta[n]["path"]], runs[n]) for n in names]
-            poses = poses_to_local(np.stack([t[0][window] for t in tracks]), origin)
-            vel = np.einsum("ij,atj->ati", rotation(-origin[2]), np.stack([t[1][window] for t in tracks]))
-            agents = AgentTracks(
-                ids=tuple(names),
-                kinds=tuple(traffic.meta[n]["kind"] for n in names),
-                poses=poses,
-                velocities=vel,
-                sizes=np.stack([traffic.meta[n]["size"] for n in names]),
-                colors=np.stack([traffic.meta[n]["color"] for n in names]).astype(np.uint8),
-            )
-        else:
-            agents = AgentTracks.empty()
+        agents = _agent_tracks(traffic, paths, runs, origin, window)
         run = runs["ego"]
         k0 = origin_step + T0_INDEX
         v0, a0 = float(run.v[k0]), float(run.a[k0])
