@@ -155,16 +155,22 @@ def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
     return _finish(options, context, model, "vae", summary)
 
 
-def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
-    """TA-DWM on latents of the (frozen) VAE of ``init``."""
+def _load_with_latents(options: PhaseOptions, context: DistributedContext):
+    """The ``init`` model (checked against the benchmark vocabulary), the frame cache and its latents."""
     from model.training.common import check_vocabulary, load_model
-    from model.training.world_model_phase import WorldModelObjective
 
     anchors = benchmark_anchors(options)
     model = load_model(options.init, options.preset, options.seed, anchors)
     check_vocabulary(model, anchors)
     frames = _frames(options, context, anchors)
-    latents = _latents(options, context, model, frames)
+    return model, frames, _latents(options, context, model, frames)
+
+
+def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
+    """TA-DWM on latents of the (frozen) VAE of ``init``."""
+    from model.training.world_model_phase import WorldModelObjective
+
+    model, frames, latents = _load_with_latents(options, context)
     objective = WorldModelObjective(model, latents, frames, options.counterfactual_fraction, options.seed)
     summary = _train(objective, options, context, "world-model")
     # The planner starts from the trained encoders (its inherited copies; refreshed by the planner phase too).
@@ -176,14 +182,9 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
     """The planner with L_plan on frozen inherited (or re-initialised, trainable) encoders."""
-    from model.training.common import check_vocabulary, load_model
     from model.training.planner_phase import PlannerObjective, prepare_planner
 
-    anchors = benchmark_anchors(options)
-    model = load_model(options.init, options.preset, options.seed, anchors)
-    check_vocabulary(model, anchors)
-    frames = _frames(options, context, anchors)
-    latents = _latents(options, context, model, frames)
+    model, frames, latents = _load_with_latents(options, context)
     prepare_planner(model, options.representation, options.seed)
     objective = PlannerObjective(model, latents, frames, options.representation)
     summary = _train(objective, options, context, "planner")
@@ -192,14 +193,9 @@ def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
     """The Future-aware Rewarder on candidates from the frozen planner of ``init``."""
-    from model.training.common import check_vocabulary, load_model
     from model.training.rewarder_phase import RewarderObjective, prepare_candidates
 
-    anchors = benchmark_anchors(options)
-    model = load_model(options.init, options.preset, options.seed, anchors)
-    check_vocabulary(model, anchors)
-    frames = _frames(options, context, anchors)
-    latents = _latents(options, context, model, frames)
+    model, frames, latents = _load_with_latents(options, context)
     candidates_dir = Path(options.candidates_dir or Path(options.run_dir) / "candidates")
     if context.is_main:
         prepare_candidates(
