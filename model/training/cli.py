@@ -220,10 +220,13 @@ def _options(args: argparse.Namespace, **overrides):
 def _train_phase(phase: str):
     def handler(args: argparse.Namespace) -> int:
         from model.training.curriculum import run_phase, set_threads
+        from model.training.distributed import is_main_process
 
         set_threads(args.threads)
         summary = run_phase(phase, _options(args))
-        print(json.dumps({"phase": phase, **summary}, default=str))
+        # Under torchrun every rank returns the same summary; one prints it (two would interleave).
+        if is_main_process():
+            print(json.dumps({"phase": phase, **summary}, default=str))
         return 0
 
     return handler
@@ -231,6 +234,7 @@ def _train_phase(phase: str):
 
 def _train_all(args: argparse.Namespace) -> int:
     from model.training.curriculum import CurriculumPlan, run_curriculum, set_threads
+    from model.training.distributed import is_main_process
 
     set_threads(args.threads)
     plan = CurriculumPlan(
@@ -243,7 +247,8 @@ def _train_all(args: argparse.Namespace) -> int:
     base = _options(args, out=args.out, run_dir=args.run_root)
     results = run_curriculum(base, plan, args.out, args.run_root)
     total = sum(r.get("wall_seconds", 0.0) for r in results.values())
-    print(json.dumps({"out": args.out, "total_seconds": total, "phases": results}, default=str))
+    if is_main_process():
+        print(json.dumps({"out": args.out, "total_seconds": total, "phases": results}, default=str))
     return 0
 
 

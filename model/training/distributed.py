@@ -32,6 +32,11 @@ class DistributedContext:
         return self.world_size > 1
 
 
+def is_main_process() -> bool:
+    """True in a plain run and in torchrun's rank 0 (the one process that reports)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def setup(device: str | None = None) -> DistributedContext:
     """Join the torchrun process group if there is one; pick the device (CUDA per local rank, else CPU).
 
