@@ -105,8 +105,9 @@ def register(cli) -> None:
 
     world = cli.add_command(
         "world-model",
-        "world model vs the renderer's true future: PSNR/SSIM per frame for expert and counterfactual "
-        "trajectories, and the motion-sensitivity analysis (plot + numbers)",
+        "world model vs the renderer's true future: PSNR/SSIM per frame and FID/FVD (not checked against "
+        "the reference implementations) for expert and counterfactual trajectories, and the "
+        "motion-sensitivity analysis (plot + numbers)",
         _eval_world_model,
         group="eval",
     )
@@ -118,6 +119,13 @@ def register(cli) -> None:
         "--trajectories", type=_positive, default=6, help="trajectories per sample for motion sensitivity"
     )
     world.add_argument("--plot", default="runs/eval/motion_sensitivity.png", help="where the PNG goes")
+    world.add_argument(
+        "--no-fid-fvd",
+        dest="fid_fvd",
+        action="store_false",
+        help="skip FID / FVD (InceptionV3 + I3D on CPU: about 0.5 s per frame and 2 s per clip on a busy "
+        "2-core machine)",
+    )
     world.add_argument("--seed", type=int, default=0)
     world.add_argument("--threads", type=_positive, default=2)
     world.add_argument("--json", action="store_true")
@@ -363,6 +371,7 @@ def _eval_world_model(args: argparse.Namespace) -> int:
         trajectories=args.trajectories,
         seed=args.seed,
         plot_path=args.plot,
+        fid_fvd=args.fid_fvd,
     )
     _write_json(report, args.json_out)
     if args.json:

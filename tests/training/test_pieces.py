@@ -69,7 +69,9 @@ def test_plan_evaluation_rows_are_consistent(workspace):
 
 def test_world_model_evaluation_report(workspace, tmp_path):
     model = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])
-    report = evaluate_world_model(model, "test", 1, steps=1, trajectories=3, plot_path=tmp_path / "m.png")
+    report = evaluate_world_model(
+        model, "test", 1, steps=1, trajectories=3, plot_path=tmp_path / "m.png", fid_fvd=False
+    )  # FID / FVD (slow on CPU): tests/evaluation/test_generative_metrics.py
     for key in (
         "expert_vs_true_expert",
         "counterfactual_vs_true_counterfactual",
@@ -79,6 +81,7 @@ def test_world_model_evaluation_report(workspace, tmp_path):
         assert 0 < report[key]["mean_ssim"] <= 1
     assert report["motion_sensitivity"]["pairs"] == 3
     assert (tmp_path / "m.png").stat().st_size > 1000
+    assert report["fid_fvd"] == "skipped (--no-fid-fvd)"
 
 
 def test_cli_registers_train_and_eval_commands(capsys):
