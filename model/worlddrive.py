@@ -268,7 +268,9 @@ class WorldDrive(nn.Module):
                 raise InvalidInputError(f"frames[{index}]", "image is smaller than 2x2 pixels")
             resized = cv2.resize(array, (width, height), interpolation=cv2.INTER_LINEAR)
             out[index] = resized.astype(np.float32) * (2.0 / 255.0) - 1.0
-        return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+        # The (H, W, C) -> (C, H, W) copy in NumPy: a torch copy of this size would start an OpenMP
+        # team on the caller's thread (a server's decode thread), competing with the model's.
+        return torch.from_numpy(np.ascontiguousarray(out.transpose(0, 3, 1, 2)))
 
     def _check_frames(self, frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         if not isinstance(frames, torch.Tensor):
