@@ -1,4 +1,4 @@
-"""A dynamic micro-batcher: one inference thread fed by a bounded FIFO queue.
+"""A dynamic micro-batcher: inference threads (one by default) fed by one bounded FIFO queue.
 
 Semantics (serving-reference section 6.1):
 
@@ -17,6 +17,10 @@ Semantics (serving-reference section 6.1):
   request is retried alone so one bad input never fails its batch-mates.
 * Batch execution time is learnt per batch size (:class:`BatchCostModel`), seeded by :meth:`calibrate`
   which doubles as the warm-up of every batch size.
+* ``workers`` > 1 runs that many inference threads on the same queue and the same ``run_batch``
+  (Triton's instance count): on a small CPU, two single-threaded workers finish twice the work of one
+  two-threaded worker at batch 1, and a request that arrives while one batch runs starts at once on
+  the other worker instead of waiting for it. Admission predicts the finish over all workers.
 """
 
 from __future__ import annotations
@@ -163,9 +167,10 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         observer: BatchObserver | None = None,
         cost_model: BatchCostModel | None = None,
         name: str = "batcher",
+        workers: int = 1,
     ) -> None:
-        if max_batch_size < 1 or max_queue_size < 1 or max_wait_s < 0:
-            raise ValueError("max_batch_size and max_queue_size must be >= 1 and max_wait_s >= 0")
+        if max_batch_size < 1 or max_queue_size < 1 or max_wait_s < 0 or workers < 1:
+            raise ValueError("max_batch_size, max_queue_size and workers must be >= 1 and max_wait_s >= 0")
         self.run_batch = run_batch
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_s
@@ -173,26 +178,32 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         self.observer = observer
         self.cost = cost_model or BatchCostModel()
         self.name = name
+        self.workers = workers
         self._queue: collections.deque[_Pending[PayloadT, ResultT]] = collections.deque()
         self._cond = threading.Condition()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._accepting = False
         self._stopping = False
-        self._busy_until = 0.0  # predicted end of the running batch (monotonic), 0 when idle
-        self._in_flight = 0
+        # Per worker: predicted end of its running batch (monotonic), 0 when idle; and its batch size.
+        self._busy_until = [0.0] * workers
+        self._running = [0] * workers
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        """Start the inference thread and accept requests."""
-        if self._thread is not None:
+        """Start the inference threads and accept requests."""
+        if self._threads:
             raise RuntimeError(f"{self.name} already started")
         self._stopping = False
-        self._thread = threading.Thread(target=self._loop, name=self.name, daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._loop, args=(index,), name=f"{self.name}-{index}", daemon=True)
+            for index in range(self.workers)
+        ]
+        for thread in self._threads:
+            thread.start()
         self._accepting = True
 
     def stop(self, drain_timeout_s: float = 10.0) -> None:
-        """Refuse new requests, finish the queued ones (up to ``drain_timeout_s``), then end the thread.
+        """Refuse new requests, finish the queued ones (up to ``drain_timeout_s``), then end the threads.
 
         Blocking: call it from a thread (``asyncio.to_thread``) when the event loop must keep running
         to deliver the drained results.
@@ -208,13 +219,17 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             self._cond.notify_all()
         for item in leftovers:
             self._reject(item, REJECT_NOT_ACCEPTING, "the service is shutting down")
-        if self._thread is not None:
-            self._thread.join(timeout=max(deadline - time.monotonic(), 1.0))
-            self._thread = None
+        for thread in self._threads:
+            thread.join(timeout=max(deadline - time.monotonic(), 1.0))
+        self._threads = []
+
+    @property
+    def _in_flight(self) -> int:
+        return sum(self._running)
 
     @property
     def alive(self) -> bool:
-        return self._thread is not None and self._thread.is_alive() and not self._stopping
+        return bool(self._threads) and all(t.is_alive() for t in self._threads) and not self._stopping
 
     @property
     def accepting(self) -> bool:
@@ -246,7 +261,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         if len(self._queue) >= self.max_queue_size:
             return REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
         finish = self._predicted_finish(now, len(self._queue), deadline)
-        idle = not self._queue and not self._in_flight
+        idle = not self._queue and 0 in self._running
         if finish > deadline and (not idle or now >= deadline):
             return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
         return "", ""
@@ -283,13 +298,19 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             raise
 
     def _predicted_finish(self, now: float, position: int, deadline: float) -> float:
-        # Batches ahead are as large as still fits before the deadline (as _next_batch forms them).
-        start = max(now, self._busy_until)
+        # Holding self._cond. The requests ahead go out in batches as large as still fit before the
+        # deadline (as _next_batch forms them), each to the worker that frees up first.
+        free_at = sorted(max(now, busy) for busy in self._busy_until)
+        start = free_at[0]
         size = self.max_batch_size
         while size > 1 and self.cost.estimate(size) > deadline - start:
             size -= 1
-        full_batches_ahead, rest = divmod(position, size)
-        return start + full_batches_ahead * self.cost.estimate(size) + self.cost.estimate(rest + 1)
+        ahead = position
+        while ahead >= size:  # a full batch of those ahead takes the earliest free worker
+            free_at[0] += self.cost.estimate(size)
+            free_at.sort()
+            ahead -= size
+        return free_at[0] + self.cost.estimate(ahead + 1)
 
     # ----------------------------------------------------------------- warm-up
     def calibrate(self, make_payload: Callable[[int], PayloadT], repeats: int = 3) -> dict[int, float]:
@@ -311,23 +332,24 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         return self.cost.snapshot()
 
     # ----------------------------------------------------------------- inference thread
-    def _loop(self) -> None:
+    def _loop(self, worker: int) -> None:
         while True:
-            batch = self._next_batch()
+            batch = self._next_batch(worker)
             if batch is None:
                 return
             if batch:
-                self._execute(batch)
+                self._execute(worker, batch)
 
-    def _next_batch(self) -> list[_Pending[PayloadT, ResultT]] | None:
+    def _next_batch(self, worker: int) -> list[_Pending[PayloadT, ResultT]] | None:
         with self._cond:
             while not self._queue:
                 if self._stopping:
                     return None
                 self._cond.wait()
-            oldest = self._queue[0]
-            while len(self._queue) < self.max_batch_size and not self._stopping:
-                # Wait for more from the oldest arrival, never past the oldest request's slack.
+            while self._queue and len(self._queue) < self.max_batch_size and not self._stopping:
+                # Wait for more from the oldest arrival, never past the oldest request's slack. (With
+                # several workers another one may take the queue meanwhile: then this one gets [].)
+                oldest = self._queue[0]
                 planned = min(len(self._queue) + 1, self.max_batch_size)
                 launch_by = min(
                     oldest.arrival + self.max_wait_s, oldest.deadline - self.cost.estimate(planned)
@@ -360,8 +382,8 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             for item in batch:
                 item.launched_at = now
             if batch:
-                self._in_flight = len(batch)
-                self._busy_until = now + self.cost.estimate(len(batch))
+                self._running[worker] = len(batch)
+                self._busy_until[worker] = now + self.cost.estimate(len(batch))
             depth = len(self._queue)
         for item, why in dropped:
             if why == "cancelled":
@@ -373,14 +395,14 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             self.observer.on_queue_depth(depth)
         return batch
 
-    def _execute(self, batch: list[_Pending[PayloadT, ResultT]]) -> None:
+    def _execute(self, worker: int, batch: list[_Pending[PayloadT, ResultT]]) -> None:
         began = time.perf_counter()
         results = self._run_isolated([item.payload for item in batch])
         exec_s = time.perf_counter() - began
         self.cost.observe(len(batch), exec_s)
         with self._cond:
-            self._in_flight = 0
-            self._busy_until = 0.0
+            self._running[worker] = 0
+            self._busy_until[worker] = 0.0
             self._cond.notify_all()
         waits = [item.launched_at - item.arrival for item in batch]
         for item, result, wait in zip(batch, results, waits, strict=True):

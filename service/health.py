@@ -54,6 +54,7 @@ async def info(request: Request) -> dict[str, object]:
         if batcher is None
         else {
             "max_batch_size": batcher.max_batch_size,
+            "workers": batcher.workers,
             "max_wait_ms": 1000 * batcher.max_wait_s,
             "max_queue_size": batcher.max_queue_size,
             "batch_exec_ms": {str(n): round(1000 * s, 3) for n, s in batcher.cost.snapshot().items()},

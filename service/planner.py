@@ -156,8 +156,9 @@ class PlanService:
         self.load_seconds = time.perf_counter() - began
         self.metrics.model_ready.set(1)
         log.info(
-            "planner ready in %.1f s: batch <= %d, cost model (ms) %s",
+            "planner ready in %.1f s: %d worker(s), batch <= %d, cost model (ms) %s",
             self.load_seconds,
+            self.batcher.workers,
             self.batcher.max_batch_size,
             {n: round(1000 * s, 2) for n, s in self.batcher.cost.snapshot().items()},
         )
@@ -181,6 +182,7 @@ class PlanService:
             observer=self.metrics,
             cost_model=BatchCostModel(),
             name="plan-batcher",
+            workers=self.settings.plan_workers,
         )
         if self.settings.warmup:
             examples = [engine.example_input(seed) for seed in range(max_batch)]

@@ -52,6 +52,13 @@ class Settings(BaseSettings):
         ge=1,
         description="largest micro-batch; unset: the model's max_plan_batch; 1: no batching",
     )
+    plan_workers: int = Field(
+        default=1,
+        ge=1,
+        le=16,
+        description="inference threads taking batches from the /plan queue; with N workers give each "
+        "cores / N torch threads (WORLDDRIVE_TORCH_THREADS)",
+    )
     max_batch_wait_ms: float = Field(
         default=2.0, ge=0, description="longest a partial batch waits, counted from its oldest request"
     )

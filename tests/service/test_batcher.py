@@ -331,3 +331,88 @@ async def test_batches_shrink_to_what_still_meets_the_deadlines():
         batcher.stop()
     assert values == pytest.approx([fn.expected(p) for p in (2, 3, 4, 5)])
     assert fn.batches == [[1], [2, 3], [4, 5]] and observer.rejected == []  # none shed, none too slow
+
+
+class Concurrency:
+    """A real batched function that counts how many of its calls run at once; calls wait on ``release``."""
+
+    def __init__(self) -> None:
+        self.active = 0
+        self.peak = 0
+        self.lock = threading.Lock()
+        self.release = threading.Event()
+        self.batches: list[list[int]] = []
+
+    def __call__(self, payloads):
+        with self.lock:
+            self.active += 1
+            self.peak = max(self.peak, self.active)
+        try:
+            self.release.wait(timeout=10)
+            with self.lock:
+                self.batches.append(list(payloads))
+            return [p * p for p in payloads]
+        finally:
+            with self.lock:
+                self.active -= 1
+
+
+@pytest.mark.asyncio
+async def test_two_workers_run_batches_at_the_same_time():
+    fn = Concurrency()
+    batcher = make(fn, max_batch_size=1, workers=2)
+    try:
+        first = asyncio.ensure_future(batcher.submit(2, far()))
+        second = asyncio.ensure_future(batcher.submit(3, far()))
+        await wait_until(lambda: fn.active == 2)  # both started before either finished
+        fn.release.set()
+        results = await asyncio.gather(first, second)
+    finally:
+        fn.release.set()
+        batcher.stop()
+    assert [value for value, _ in results] == [4, 9] and fn.peak == 2
+
+
+@pytest.mark.asyncio
+async def test_admission_counts_a_free_second_worker():
+    # One worker is held inside a batch believed to take 500 ms. A request due in 300 ms is hopeless
+    # behind it with one worker, and starts at once on the idle one with two.
+    for workers, admitted in ((1, False), (2, True)):
+        fn = Concurrency()
+        cost = BatchCostModel()
+        cost.observe(1, 0.25)
+        batcher = make(fn, max_batch_size=1, workers=workers, cost_model=cost)
+        try:
+            blocker = asyncio.ensure_future(batcher.submit(1, far()))
+            await wait_until(lambda fn=fn: fn.active == 1)
+            try:
+                batcher.check_admission(time.monotonic() + 0.3)
+                verdict = True
+            except Rejected as rejection:
+                assert rejection.code == REJECT_DEADLINE
+                verdict = False
+            fn.release.set()
+            await blocker
+        finally:
+            fn.release.set()
+            batcher.stop()
+        assert verdict is admitted, f"workers={workers}"
+
+
+@pytest.mark.asyncio
+async def test_many_requests_over_two_workers_each_get_their_own_result():
+    fn = Recorder()
+    batcher = make(fn, max_batch_size=3, workers=2, max_wait_s=0.001)
+    try:
+        outs = await asyncio.gather(*(batcher.submit(p, far()) for p in range(1, 31)))
+    finally:
+        batcher.stop()
+    assert [value for value, _ in outs] == pytest.approx([fn.expected(p) for p in range(1, 31)])
+    assert sorted(p for b in fn.batches for p in b) == list(range(1, 31))
+    assert max(len(b) for b in fn.batches) <= 3
+    assert not batcher.alive
+
+
+def test_workers_must_be_positive():
+    with pytest.raises(ValueError):
+        MicroBatcher(lambda payloads: payloads, max_batch_size=1, max_wait_s=0.0, max_queue_size=1, workers=0)
