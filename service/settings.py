@@ -33,7 +33,12 @@ class Settings(BaseSettings):
     )
     preset: str = Field(default="cpu", description="preset used when no checkpoint is found")
     seed: int = Field(default=0, description="seed of the random-init fallback model")
-    torch_threads: int = Field(default=2, ge=1, description="torch intra-op threads of the serving process")
+    torch_threads: int = Field(
+        default=1,
+        ge=1,
+        description="torch intra-op threads of the serving process, shared by its /plan workers (default "
+        "sized for 2 cores: 2 workers x 1 thread)",
+    )
     autocast_bf16: bool = Field(
         default=False,
         description="bf16 autocast for /plan; off by default: on CPUs without bf16 units (this 2-core "
@@ -53,7 +58,7 @@ class Settings(BaseSettings):
         description="largest micro-batch; unset: the model's max_plan_batch; 1: no batching",
     )
     plan_workers: int = Field(
-        default=1,
+        default=2,
         ge=1,
         le=16,
         description="inference threads taking batches from the /plan queue; with N workers give each "
