@@ -16,11 +16,13 @@ DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
 # Per-phase defaults sized for the 2-core CPU curriculum: (steps, batch per replica, lr).
+# (steps, batch size, peak LR) per phase: the shipped checkpoint's schedules (README, Training; its
+# VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule).
 PHASE_DEFAULTS = {
-    "vae": (150, 2, 1e-3),
-    "world-model": (200, 8, 5e-4),
-    "planner": (400, 16, 2e-3),
-    "rewarder": (200, 16, 3e-4),
+    "vae": (2700, 2, 1e-3),
+    "world-model": (3000, 16, 1e-3),
+    "planner": (1200, 16, 1e-3),
+    "rewarder": (400, 16, 3e-4),
 }
 PHASE_HELP = {
     "vae": "phase 0 (cpu preset): fit the small causal VAE on procedural frames, then freeze it",
@@ -66,7 +68,7 @@ def register(cli) -> None:
     for phase in ("vae", "world-model", "planner", "rewarder"):
         _add_phase_knobs(everything, phase)
     everything.add_argument(
-        "--planner-warmup-steps", type=int, default=20, help="planner LR warm-up (default 20)"
+        "--planner-warmup-steps", type=int, default=50, help="planner LR warm-up (default 50)"
     )
     # The shipped CPU run: futures and rewarder candidates for the first 800 of the 3000 rows.
     everything.set_defaults(future_samples=800, rewarder_samples=800)
@@ -154,7 +156,7 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
         "--anchors-cache-dir", default="var/cache", help="benchmark anchors (shared with eval)"
     )
     parser.add_argument(
-        "--train-samples", type=_positive, default=3000, help="train split rows cached (default 3000)"
+        "--train-samples", type=_positive, default=6000, help="train split rows cached (default 6000)"
     )
     parser.add_argument(
         "--future-samples",

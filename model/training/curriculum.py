@@ -33,7 +33,7 @@ class PhaseOptions:
     init: str | None = None
     preset: str = "cpu"
     cache_dir: str = "runs/cache"
-    train_samples: int = 3000
+    train_samples: int = 6000
     future_samples: int | None = None  # rows with future latents (world model); None: all
     rewarder_samples: int | None = None  # rows the rewarder's candidates are prepared for; None: all
     candidates_dir: str | None = None  # where the rewarder's candidates live; None: run_dir/candidates
@@ -239,11 +239,11 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
 class CurriculumPlan:
     """Per-phase step counts, batch sizes and learning rates of ``train all``."""
 
-    vae: tuple[int, int, float] = (150, 2, 1e-3)
-    world_model: tuple[int, int, float] = (200, 8, 5e-4)
-    planner: tuple[int, int, float] = (400, 16, 2e-3)
-    rewarder: tuple[int, int, float] = (200, 16, 3e-4)
-    planner_warmup: int = 20  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
+    vae: tuple[int, int, float] = (2700, 2, 1e-3)
+    world_model: tuple[int, int, float] = (3000, 16, 1e-3)
+    planner: tuple[int, int, float] = (1200, 16, 1e-3)
+    rewarder: tuple[int, int, float] = (400, 16, 3e-4)
+    planner_warmup: int = 50  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
 
 
 def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root: str) -> dict[str, dict]:
