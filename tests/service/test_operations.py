@@ -110,7 +110,8 @@ def test_draining_drops_readiness_and_refuses_new_work(model):
 
 def test_shutdown_drains_queued_requests(model):
     results: list[int] = []
-    with make_client(model, warmup=False, max_batch_size=1) as closing:
+    # One worker, batch 1: requests run one at a time, so some are still queued when shutdown begins.
+    with make_client(model, warmup=False, max_batch_size=1, plan_workers=1) as closing:
         planner = closing.app.state.planner
 
         def call(_: int) -> None:
