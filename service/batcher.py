@@ -184,9 +184,8 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         self._threads: list[threading.Thread] = []
         self._accepting = False
         self._stopping = False
-        # Per worker: predicted end of its running batch (monotonic), 0 when idle; and its batch size.
+        # Per worker: predicted end of its running batch (monotonic), 0 while it is idle.
         self._busy_until = [0.0] * workers
-        self._running = [0] * workers
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -224,8 +223,8 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         self._threads = []
 
     @property
-    def _in_flight(self) -> int:
-        return sum(self._running)
+    def _in_flight(self) -> bool:
+        return any(self._busy_until)
 
     @property
     def alive(self) -> bool:
@@ -261,7 +260,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         if len(self._queue) >= self.max_queue_size:
             return REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
         finish = self._predicted_finish(now, len(self._queue), deadline)
-        idle = not self._queue and 0 in self._running
+        idle = not self._queue and 0.0 in self._busy_until
         if finish > deadline and (not idle or now >= deadline):
             return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
         return "", ""
@@ -382,8 +381,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             for item in batch:
                 item.launched_at = now
             if batch:
-                self._running[worker] = len(batch)
-                self._busy_until[worker] = now + self.cost.estimate(len(batch))
+                self._busy_until[worker] = now + self.cost.estimate(len(batch))  # > 0: monotonic
             depth = len(self._queue)
         for item, why in dropped:
             if why == "cancelled":
@@ -401,7 +399,6 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         exec_s = time.perf_counter() - began
         self.cost.observe(len(batch), exec_s)
         with self._cond:
-            self._running[worker] = 0
             self._busy_until[worker] = 0.0
             self._cond.notify_all()
         waits = [item.launched_at - item.arrival for item in batch]
