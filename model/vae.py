@@ -102,7 +102,8 @@ class CogVideoXVAE(nn.Module):
     def _padding_state(self, frames: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """Encoder output and conv cache of the all-zero first chunk, for batch 1 (cached in eval)."""
         _, _, channels, height, width = frames.shape
-        key = (height, width, frames.device, frames.dtype, self.autocast_bf16)
+        # int(): under torch.jit.trace sizes are traced values, and the cache must still hit.
+        key = (int(height), int(width), frames.device, frames.dtype, self.autocast_bf16)
         state = self._padding_cache.get(key)
         if state is None:
             zeros = frames.new_zeros(1, channels, HISTORY_CHUNK_FRAMES, height, width)

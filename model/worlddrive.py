@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from model.adapter import VisualAdapter
+from model.plan_graphs import PlanGraphs
 from model.planner import MultiModalPlanner, PlannerOutput, select_top_k
 from model.presets import WorldDriveConfig, get_config
 from model.rewarder import FutureAwareRewarder
@@ -46,12 +47,22 @@ MAX_TOP_K = 16
 
 def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
     """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the ``cpu`` preset
-    runs in fp32: at its widths (VAE 4-16 channels, d = 128) bf16 autocast is no faster for the VAE
-    at batch 1 and 2x slower from batch 2 up, and 5x slower for the planner and rewarder (weight
-    casts and small-GEMM paths dominate); the paper widths favour bf16 (AMX)."""
+    runs in fp32, so training and ``worlddrive eval`` give the same numbers on every CPU (bf16 results
+    depend on the kernels a CPU picks); the paper widths favour bf16 (AMX). The service may still plan
+    in bf16 where :func:`fast_bf16` says it pays."""
     if device.type == "cuda":
         return True, True
     return (preset != "cpu", preset != "cpu")
+
+
+def fast_bf16(device: torch.device) -> bool:
+    """Whether bf16 autocast speeds up planning on ``device``: on CUDA, and on CPUs with AMX bf16 tiles
+    (measured on a 2-core Xeon with AMX, cpu preset, 1 thread: 14 vs 19 ms at batch 1,
+    57 vs 87 ms at batch 8). Without AMX, oneDNN's bf16 paths at the cpu preset's widths are slower."""
+    if device.type == "cuda":
+        return True
+    is_amx = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return device.type == "cpu" and bool(is_amx and is_amx())
 
 
 @dataclass
@@ -107,6 +118,7 @@ class WorldDrive(nn.Module):
         self.rewarder = FutureAwareRewarder(config)
         self.vae_bf16 = False  # runtime precision knobs, see set_autocast
         self.network_bf16 = False
+        self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
         self.vae.requires_grad_(False)
         self.eval()
 
@@ -180,10 +192,30 @@ class WorldDrive(nn.Module):
         """
         self.vae_bf16 = bool(vae)
         self.network_bf16 = bool(vae if networks is None else networks)
+        self.plan_graphs = None  # traced at the old precision
         self.vae.autocast_bf16 = self.vae_bf16
         # Decoding in bf16 amplifies last-bit differences between batch sizes into visible pixel
         # differences, so on CPU (where simulate is not latency-bound) frames decode in fp32.
         self.vae.decode_bf16 = self.vae_bf16 and self.device.type == "cuda"
+
+    def train(self, mode: bool = True) -> WorldDrive:
+        if mode:
+            self.plan_graphs = None  # weights are about to change
+        return super().train(mode)
+
+    def trace_plan(self, batch_sizes: Iterable[int]) -> None:
+        """Run :meth:`plan`'s encoders and planner as TorchScript graphs for these batch sizes (traced
+        now, at the current weights and precision; exactly the eager values). In a multi-threaded
+        server they run without holding the GIL (see :mod:`model.plan_graphs`). ``set_autocast`` and
+        ``train()`` drop them; other batch sizes run eagerly."""
+        graphs = PlanGraphs(self, "encode_history", "_eager_planner")
+        height, width = self.planner_image_size
+        graphs.trace_batch_sizes(batch_sizes, (NUM_HISTORY_FRAMES, 3, height, width), EGO_STATUS_DIM)
+        self.plan_graphs = graphs
+
+    def _eager_planner(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
+        with self._autocast():
+            return self.planner(adapted, ego_status)
 
     def compile_plan(self, mode: str | None = None) -> None:
         """``torch.compile`` the plan path's heavy parts in place: the VAE encoder and the decoders.
@@ -315,12 +347,16 @@ class WorldDrive(nn.Module):
         if not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
             raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
         ego_status = ego_status.to(self.device, torch.float32)
+        graphs = self.plan_graphs
         start = time.perf_counter()
-        adapted = self.encode_history(frames)
+        adapted = graphs.encode(frames) if graphs is not None else None
+        if adapted is None:
+            adapted = self.encode_history(frames)
         self._sync()
         encoded = time.perf_counter()
-        with self._autocast():
-            planner_out = self.planner(adapted, ego_status)
+        planner_out = graphs.plan(adapted, ego_status) if graphs is not None else None
+        if planner_out is None:
+            planner_out = self._eager_planner(adapted, ego_status)
         top = select_top_k(planner_out, self.anchors, k)
         self._sync()
         planned = time.perf_counter()
@@ -453,4 +489,4 @@ class WorldDrive(nn.Module):
         return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
-__all__ = ["PlanOutput", "WorldDrive", "default_precision"]
+__all__ = ["PlanOutput", "WorldDrive", "default_precision", "fast_bf16"]

@@ -20,6 +20,7 @@ stops them in reverse order. What you reuse:
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -54,6 +55,10 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         await components.start()
+        # The model, the app and the warm-up leave ~440k objects that a full (generation 2) collection
+        # would walk on every trigger: 155 ms with the GIL held, stalling every request in flight.
+        # Frozen, they are skipped; what requests allocate later is still collected.
+        gc.freeze()
         try:
             yield
         finally:

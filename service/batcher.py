@@ -30,6 +30,7 @@ import collections
 import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -168,9 +169,12 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         cost_model: BatchCostModel | None = None,
         name: str = "batcher",
         workers: int = 1,
+        worker_nice: int = 0,
     ) -> None:
         if max_batch_size < 1 or max_queue_size < 1 or max_wait_s < 0 or workers < 1:
             raise ValueError("max_batch_size, max_queue_size and workers must be >= 1 and max_wait_s >= 0")
+        if not 0 <= worker_nice <= 19:
+            raise ValueError("worker_nice must be within 0..19")
         self.run_batch = run_batch
         self.max_batch_size = max_batch_size
         self.max_wait_s = max_wait_s
@@ -179,6 +183,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         self.cost = cost_model or BatchCostModel()
         self.name = name
         self.workers = workers
+        self.worker_nice = worker_nice
         self._queue: collections.deque[_Pending[PayloadT, ResultT]] = collections.deque()
         self._cond = threading.Condition()
         self._threads: list[threading.Thread] = []
@@ -332,6 +337,12 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
 
     # ----------------------------------------------------------------- inference thread
     def _loop(self, worker: int) -> None:
+        if self.worker_nice and hasattr(os, "setpriority"):
+            # Linux: a thread id names one thread, so only this inference thread yields to the rest.
+            thread = threading.get_native_id()
+            with contextlib.suppress(OSError):
+                current = os.getpriority(os.PRIO_PROCESS, thread)
+                os.setpriority(os.PRIO_PROCESS, thread, min(current + self.worker_nice, 19))
         while True:
             batch = self._next_batch(worker)
             if batch is None:
@@ -345,9 +356,15 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
                 if self._stopping:
                     return None
                 self._cond.wait()
-            while self._queue and len(self._queue) < self.max_batch_size and not self._stopping:
-                # Wait for more from the oldest arrival, never past the oldest request's slack. (With
-                # several workers another one may take the queue meanwhile: then this one gets [].)
+            while (
+                self._queue
+                and len(self._queue) < self.max_batch_size
+                and not self._stopping
+                and not self._other_worker_idle(worker)
+            ):
+                # Wait for more from the oldest arrival, never past the oldest request's slack. Only the
+                # last free worker waits: while another is idle, a request that arrives meanwhile runs
+                # there at once. (Another worker may take the queue meanwhile: then this one gets [].)
                 oldest = self._queue[0]
                 planned = min(len(self._queue) + 1, self.max_batch_size)
                 launch_by = min(
@@ -392,6 +409,10 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         if self.observer:
             self.observer.on_queue_depth(depth)
         return batch
+
+    def _other_worker_idle(self, worker: int) -> bool:
+        # Holding self._cond.
+        return any(busy == 0.0 for index, busy in enumerate(self._busy_until) if index != worker)
 
     def _execute(self, worker: int, batch: list[_Pending[PayloadT, ResultT]]) -> None:
         began = time.perf_counter()

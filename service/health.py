@@ -49,6 +49,10 @@ async def info(request: Request) -> dict[str, object]:
             "preset": engine.preset,
             "checkpoint": str(engine.checkpoint) if engine.checkpoint is not None else None,
             "image_size": list(engine.image_size),
+            "bf16": {"vae": engine.model.vae_bf16, "networks": engine.model.network_bf16},
+            "torchscript_batch_sizes": []
+            if engine.model.plan_graphs is None
+            else engine.model.plan_graphs.batch_sizes,
         },
         "batching": None
         if batcher is None

@@ -166,23 +166,29 @@ class PlanService:
     def _load_and_warm(self) -> None:
         import torch
 
+        from model.worlddrive import fast_bf16
+
         torch.set_num_threads(self.settings.torch_threads)
         if self._preloaded_model is not None:  # the caller loaded it: only an explicit checkpoint is reported
             self.engine = PlanEngine(self._preloaded_model, self.settings.checkpoint)
         else:
             self.engine = PlanEngine.load(self.settings)
         engine = self.engine
-        engine.model.set_autocast(self.settings.autocast_bf16)
+        bf16 = self.settings.autocast_bf16
+        engine.model.set_autocast(fast_bf16(engine.model.device) if bf16 == "auto" else bf16)
         max_batch = self.settings.max_batch_size or engine.max_batch
+        if self.settings.plan_torchscript and engine.model.device.type == "cpu":
+            engine.model.trace_plan(range(1, max_batch + 1))
         self.batcher = MicroBatcher(
             engine.run_batch,
             max_batch_size=max_batch,
             max_wait_s=self.settings.max_batch_wait_ms / 1000,
             max_queue_size=self.settings.max_queue_size,
             observer=self.metrics,
-            cost_model=BatchCostModel(),
+            cost_model=BatchCostModel(quantile=self.settings.admission_quantile),
             name="plan-batcher",
             workers=self.settings.plan_workers,
+            worker_nice=self.settings.plan_worker_nice,
         )
         if self.settings.warmup:
             examples = [engine.example_input(seed) for seed in range(max_batch)]

@@ -39,10 +39,24 @@ class Settings(BaseSettings):
         description="torch intra-op threads of the serving process, shared by its /plan workers (default "
         "sized for 2 cores: 2 workers x 1 thread)",
     )
-    autocast_bf16: bool = Field(
-        default=False,
-        description="bf16 autocast for /plan; off by default: on CPUs without bf16 units (this 2-core "
-        "Xeon) fp32 is about 2x faster from batch 2 up",
+    autocast_bf16: bool | Literal["auto"] = Field(
+        default="auto",
+        description="bf16 autocast for /plan: true, false, or auto (on where the CPU has AMX bf16 tiles or "
+        "on CUDA; there it is 1.3-1.6x faster than fp32 at batch 1-8; off on other CPUs)",
+    )
+    plan_torchscript: bool = Field(
+        default=True,
+        description="on CPU, run the encoders and planner as TorchScript graphs traced at start-up (one per "
+        "batch size, same values as eager): they run without holding the GIL, so the /plan workers and "
+        "the event loop stop queueing for it",
+    )
+    plan_worker_nice: int = Field(
+        default=0,
+        ge=0,
+        le=19,
+        description="niceness added to the /plan inference threads, so the event loop (HTTP parsing, "
+        "decoding, 503 answers) runs first on a saturated CPU; 0 by default: 5 raised p99 on the 2-core "
+        "machine",
     )
 
     # --- /plan latency and batching ---
@@ -66,6 +80,14 @@ class Settings(BaseSettings):
     )
     max_batch_wait_ms: float = Field(
         default=2.0, ge=0, description="longest a partial batch waits, counted from its oldest request"
+    )
+    admission_quantile: float = Field(
+        default=0.5,
+        ge=0.0,
+        le=1.0,
+        description="quantile of recent batch times that admission control and shedding predict with: "
+        "higher refuses earlier (fewer late answers, more 503s); the median refused requests that would "
+        "have made it less often on the 2-core machine",
     )
     max_queue_size: int = Field(
         default=64, ge=1, description="queued /plan requests beyond which 503 at once"

@@ -416,3 +416,58 @@ async def test_many_requests_over_two_workers_each_get_their_own_result():
 def test_workers_must_be_positive():
     with pytest.raises(ValueError):
         MicroBatcher(lambda payloads: payloads, max_batch_size=1, max_wait_s=0.0, max_queue_size=1, workers=0)
+
+
+@pytest.mark.asyncio
+async def test_only_the_last_free_worker_waits_for_batch_mates():
+    # A 5 s batch wait. With one worker a lone request waits for company (here a second request, which
+    # fills the batch of 2); with two idle workers it launches at once, as a request arriving meanwhile
+    # would start on the other worker anyway.
+    for workers in (1, 2):
+        fn = Recorder()
+        batcher = make(fn, max_batch_size=2, workers=workers, max_wait_s=5.0)
+        try:
+            first = asyncio.ensure_future(batcher.submit(3, far()))
+            await asyncio.sleep(0.3)
+            launched_alone = list(fn.batches)
+            second = asyncio.ensure_future(batcher.submit(4, far()))
+            outs = await asyncio.wait_for(asyncio.gather(first, second), timeout=2.0)
+        finally:
+            batcher.stop()
+        assert [value for value, _ in outs] == pytest.approx([fn.expected(3), fn.expected(4)])
+        if workers == 1:
+            assert launched_alone == [] and fn.batches == [[3, 4]]
+        else:
+            assert launched_alone == [[3]] and outs[0][1].batch_size == 1
+
+
+@pytest.mark.asyncio
+async def test_worker_threads_run_at_the_configured_niceness():
+    import os
+
+    seen: list[int] = []
+
+    def run(payloads):
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return list(payloads)
+
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    batcher = make(run, workers=2, worker_nice=3)
+    try:
+        await asyncio.gather(*(batcher.submit(p, far()) for p in range(4)))
+    finally:
+        batcher.stop()
+    assert seen and all(nice == min(base + 3, 19) for nice in seen)
+    assert os.getpriority(os.PRIO_PROCESS, 0) == base  # the caller's thread is untouched
+
+
+def test_worker_nice_must_be_within_0_and_19():
+    for nice in (-1, 20):
+        with pytest.raises(ValueError):
+            MicroBatcher(
+                lambda payloads: payloads,
+                max_batch_size=1,
+                max_wait_s=0.0,
+                max_queue_size=1,
+                worker_nice=nice,
+            )

@@ -74,6 +74,32 @@ def test_openapi_documents_both_body_variants_and_docs_are_served(client):
     assert "api_keys" not in info["settings"]
 
 
+def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
+    import gc
+
+    import torch
+
+    from model.worlddrive import fast_bf16
+
+    with make_client(model, autocast_bf16="auto", plan_torchscript=True) as served:
+        info = served.get("/info").json()["model"]
+        assert info["torchscript_batch_sizes"] == [1, 2]  # every batch size the batcher runs
+        bf16 = fast_bf16(torch.device("cpu"))
+        assert info["bf16"] == {"vae": bf16, "networks": bf16}
+        response = served.post("/plan", files=frame_files(), data=form(k=3))
+        assert response.status_code == 200, response.text
+        assert len(response.json()["candidates"]) == 3
+        engine = served.app.state.planner.engine
+        batch = [engine.example_input(seed, k=4) for seed in (7, 8)]
+        traced = engine.run_batch(batch)
+        graphs, model.plan_graphs = model.plan_graphs, None
+        eager = engine.run_batch(batch)
+        model.plan_graphs = graphs
+        for a, b in zip(traced, eager, strict=True):
+            assert (a.rewards == b.rewards).all() and (a.trajectories == b.trajectories).all()
+        assert gc.get_freeze_count() > 0  # start-up objects are out of the collector's way
+
+
 def test_overload_answers_503_at_once_and_serves_the_admitted(model):
     # One request at a time and a queue of one: a burst of twelve must overflow it.
     with make_client(model, max_batch_size=1, max_queue_size=1, warmup=False) as tight:
