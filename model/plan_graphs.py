@@ -88,12 +88,14 @@ class PlanGraphs:
         for size in sizes:
             self.trace(torch.zeros(size, *frame_shape), torch.zeros(size, ego_dim))
 
-    def encode(self, frames: torch.Tensor) -> torch.Tensor | None:
-        """Adapted history latents from the graph of this batch size; None when none was traced."""
-        graph = self._encode_graphs.get(int(frames.shape[0]))
-        return None if graph is None else graph(frames)
+    def covers(self, batch: int) -> bool:
+        """Whether a graph was traced for ``batch`` rows."""
+        return batch in self._encode_graphs
 
-    def plan(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput | None:
-        """The planner's output from the graph of this batch size; None when none was traced."""
-        graph = self._plan_graphs.get(int(adapted.shape[0]))
-        return None if graph is None else PlannerOutput(*graph(adapted, ego_status))
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        """Adapted history latents, from the graph of this batch size (see :meth:`covers`)."""
+        return self._encode_graphs[int(frames.shape[0])](frames)
+
+    def plan(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
+        """The planner's output, from the graph of this batch size (see :meth:`covers`)."""
+        return PlannerOutput(*self._plan_graphs[int(adapted.shape[0])](adapted, ego_status))
