@@ -31,7 +31,16 @@ def register(cli: Any) -> None:
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    parser.add_argument("--no-bf16", action="store_true", help="disable bf16 autocast")
+    precision = parser.add_mutually_exclusive_group()
+    precision.add_argument("--no-bf16", action="store_true", help="disable bf16 autocast")
+    precision.add_argument(
+        "--bf16", action="store_true", help="bf16 autocast on (what the service runs on CPUs with AMX)"
+    )
+    parser.add_argument(
+        "--torchscript",
+        action="store_true",
+        help="run the encoders and planner as TorchScript graphs, as the service does on CPU",
+    )
     parser.add_argument("--compile", action="store_true", help="torch.compile the planner and rewarder")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -95,8 +104,10 @@ def run(args: argparse.Namespace) -> int:
         model = WorldDrive.from_pretrained(args.checkpoint, device=device)
     else:
         model = WorldDrive.from_preset(args.preset, seed=0, device=device)
-    if args.no_bf16:
-        model.set_autocast(False)
+    if args.no_bf16 or args.bf16:
+        model.set_autocast(args.bf16)
+    if args.torchscript:
+        model.trace_plan([args.batch])
     if args.compile:
         model.compile_plan()
     stats = measure(model, args.batch, args.k, args.runs, args.warmup)
@@ -109,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         "threads": torch.get_num_threads(),
         "bf16": {"vae": model.vae_bf16, "networks": model.network_bf16},
         "compiled": bool(args.compile),
+        "torchscript": model.plan_graphs is not None,
         "batch": args.batch,
         "k": args.k,
         "runs": args.runs,
@@ -121,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"WorldDrive plan latency: preset={report['preset']} device={report['device']} batch={args.batch} "
         f"k={args.k} bf16(vae,networks)={model.vae_bf16},{model.network_bf16} compiled={report['compiled']} "
+        f"torchscript={report['torchscript']} "
         f"threads={report['threads']} runs={args.runs}"
     )
     print(f"{'stage':<10} {'median ms':>10} {'p99 ms':>10} {'mean ms':>10}")

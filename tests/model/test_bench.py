@@ -16,6 +16,26 @@ def test_bench_model_json(capsys):
     assert report["stages"]["total"]["median_ms"] >= report["stages"]["encoders"]["median_ms"]
 
 
+def test_bench_model_as_the_service_runs_it(capsys):
+    argv = [
+        "bench",
+        "model",
+        "--json",
+        "--runs",
+        "2",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+        "--bf16",
+        "--torchscript",
+    ]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["bf16"] == {"vae": True, "networks": True} and report["torchscript"] is True
+    assert report["stages"]["total"]["median_ms"] > 0
+
+
 def test_bench_model_table(capsys):
     assert main(["bench", "model", "--runs", "2", "--warmup", "0", "--threads", "1"]) == 0
     out = capsys.readouterr().out
