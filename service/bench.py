@@ -47,7 +47,8 @@ class BenchOptions:
     budget_ms: float = 53.0
     search_level_s: float = 6.0
     level_s: float = 20.0
-    min_search_requests: int = 60  # a level lasts at least this many arrivals (p99 needs samples)
+    min_search_requests: int = 200  # a level lasts at least this many arrivals: its p99 is then its
+    # second-worst answer, not the worst (with 60, one slow answer failed a level)
     min_level_requests: int = 300
     search_steps: int = 10
     overhead_requests: int = 60
