@@ -26,6 +26,8 @@ FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 VOCABULARY_FILE = "vocabulary.json"
+# Buffers added after format version 1 was fixed; older checkpoints load them at their initial values.
+ADDED_LATER = ("rewarder.candidate_mean", "rewarder.candidate_std")
 
 
 class CheckpointError(ValueError):
@@ -98,6 +100,9 @@ def load_checkpoint(
     state = load_file(str(weights_path))
     model = WorldDrive(config, vocabulary)
     expected = model.state_dict()
+    for name in ADDED_LATER:  # a checkpoint written before these existed: their initial (identity) values
+        if name in expected and name not in state:
+            state[name] = expected[name].clone()
     missing = sorted(set(expected) - set(state))
     if missing:
         raise CheckpointError(

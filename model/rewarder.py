@@ -1,5 +1,7 @@
 """The Future-aware Rewarder (paper 3.4, reference 1.11) and its losses L_align and L_reward.
 
+The candidate tokens e_k are first standardised per feature with statistics of the training
+candidates (buffers fitted by the rewarder phase; identity in a checkpoint that predates them).
 M learnable future-scene queries (one per world-model latent pixel, with 2D sin-cos positions)
 decode, for each candidate k, over memory [planner visual tokens; e_k] into a future scene latent
 F_k (B, K, M, d). ``latent_proj`` maps F_k into the world model's latent space (16 channels, for
@@ -39,6 +41,11 @@ class FutureAwareRewarder(nn.Module):
         super().__init__()
         d = config.planner_dim
         self.latent_size = config.world_model_latent_size
+        # 0. Per-feature standardisation of the candidate tokens e_k (saved, not learnt; identity until
+        #    fitted). The frozen trajectory encoder's tokens share a large common part (norm ~66) and
+        #    differ between candidates by ~4; read raw, the rewarder did not learn to rank (README).
+        self.register_buffer("candidate_mean", torch.zeros(d))
+        self.register_buffer("candidate_std", torch.ones(d))
         # 1. Future-scene queries with positions over the world-model latent grid.
         self.future_queries = nn.Embedding(config.num_future_queries, d)
         self.register_buffer("query_positions", sincos_2d(d, *self.latent_size), persistent=False)
@@ -50,6 +57,13 @@ class FutureAwareRewarder(nn.Module):
         self.reward_head = head(d, 128, 1)
         init_normal(self)
         self._query_cache: tuple[tuple, tuple[torch.Tensor, torch.Tensor]] | None = None
+
+    @torch.no_grad()
+    def fit_candidate_normalization(self, candidate_tokens: torch.Tensor) -> None:
+        """Set the standardisation from training candidate tokens (..., d): per-feature mean and std."""
+        flat = candidate_tokens.detach().float().reshape(-1, candidate_tokens.shape[-1])
+        self.candidate_mean.copy_(flat.mean(dim=0))
+        self.candidate_std.copy_(flat.std(dim=0).clamp_min(1e-6))
 
     def train(self, mode: bool = True) -> FutureAwareRewarder:
         self._query_cache = None
@@ -76,7 +90,8 @@ class FutureAwareRewarder(nn.Module):
         """visual_tokens (B, T, d) from the planner; candidate_tokens (B, K, d) -> rewards (B, K)."""
         batch, num_candidates, d = candidate_tokens.shape
         dtype = visual_tokens.dtype
-        candidates = candidate_tokens.to(dtype).reshape(batch * num_candidates, 1, d)
+        standardized = (candidate_tokens.float() - self.candidate_mean) / self.candidate_std
+        candidates = standardized.to(dtype).reshape(batch * num_candidates, 1, d)
         visual = (
             visual_tokens[:, None].expand(-1, num_candidates, -1, -1).reshape(batch * num_candidates, -1, d)
         )

@@ -6,7 +6,8 @@ lowest-PDMS and 3 drawn at random from the rest. Targets: true PDMS (the Bradley
 L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
 (time-averaged; all candidates of a row share one noise draw, reference 1.11). Both are computed
 once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
-Loss = L_reward + ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with
+The rewarder's candidate-token standardisation is fitted on these candidates first. Loss = L_reward
++ ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with
 ``align_weight`` 0 the rewarder learns from trajectory features alone (an ablation row).
 """
 
@@ -164,6 +165,14 @@ class RewarderObjective(Objective):
         self.candidates = {name: np.load(root / f"{name}.npy", mmap_mode="r") for name in CANDIDATE_FILES}
         self.align_weight = align_weight
         self.dataset_size = len(self.candidates["pdms"])
+        # Standardise e_k with the statistics of these candidates (the encoder is frozen, so they are
+        # constants; a resumed run restores the same values from its state).
+        with torch.no_grad():
+            tokens = self.planner.trajectory_encoder.encode_candidates(
+                torch.from_numpy(np.array(self.candidates["anchors"])),
+                torch.from_numpy(np.array(self.candidates["offsets"])),
+            )
+        self.rewarder.fit_candidate_normalization(tokens)
 
     def on_train_start(self) -> None:
         self.planner.eval()

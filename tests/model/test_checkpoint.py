@@ -78,3 +78,36 @@ def test_wrong_shape_unknown_key_and_missing_files(saved, tmp_path):
         WorldDrive.from_pretrained(target)
     with pytest.raises(CheckpointError, match="config.json: missing"):
         WorldDrive.from_pretrained(tmp_path / "nowhere")
+
+
+def test_checkpoint_without_later_buffers_loads_them_at_identity(saved, tmp_path):
+    # A checkpoint written before the rewarder's candidate standardisation existed.
+    model, path = saved
+    state = load_file(str(path / "model.safetensors"))
+    for name in ("rewarder.candidate_mean", "rewarder.candidate_std"):
+        del state[name]
+    target = tmp_path / "older"
+    target.mkdir()
+    save_file(state, str(target / "model.safetensors"))
+    for name in ("config.json", "vocabulary.json"):
+        (target / name).write_text((path / name).read_text())
+    loaded = WorldDrive.from_pretrained(target)
+    assert torch.equal(loaded.rewarder.candidate_mean, torch.zeros_like(loaded.rewarder.candidate_mean))
+    assert torch.equal(loaded.rewarder.candidate_std, torch.ones_like(loaded.rewarder.candidate_std))
+
+
+def test_fitted_candidate_standardisation_is_saved_and_used(saved, tmp_path):
+    model, _ = saved
+    tokens = torch.randn(50, 7, model.config.planner_dim) * 3 + 40
+    model.rewarder.fit_candidate_normalization(tokens)
+    flat = tokens.reshape(-1, tokens.shape[-1])
+    standardized = (flat - model.rewarder.candidate_mean) / model.rewarder.candidate_std
+    torch.testing.assert_close(standardized.mean(0), torch.zeros(flat.shape[1]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(standardized.std(0), torch.ones(flat.shape[1]), atol=1e-4, rtol=0)
+    model.save_pretrained(tmp_path / "fitted")
+    loaded = WorldDrive.from_pretrained(tmp_path / "fitted")
+    assert torch.equal(loaded.rewarder.candidate_mean, model.rewarder.candidate_mean)
+    frames, ego = _inputs(model)
+    torch.testing.assert_close(loaded.plan(frames, ego).rewards, model.plan(frames, ego).rewards)
+    model.rewarder.candidate_mean.zero_()  # the module fixture is shared: back to identity
+    model.rewarder.candidate_std.fill_(1.0)

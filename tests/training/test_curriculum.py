@@ -43,6 +43,9 @@ def test_each_phase_trains_its_parts_and_freezes_the_rest(workspace):
     assert _equal(_state(final.planner), _state(planner.planner))
     assert _equal(_state(final.world_model), _state(planner.world_model))
     assert not _equal(_state(final.rewarder), _state(planner.rewarder))
+    # ... including its candidate-token standardisation, fitted on the training candidates.
+    assert not torch.equal(final.rewarder.candidate_mean, torch.zeros_like(final.rewarder.candidate_mean))
+    assert bool((final.rewarder.candidate_std > 0).all())
     # Every phase logged every step.
     for phase in ("vae", "world-model", "planner", "rewarder"):
         with (workspace.root / "runs" / phase / "metrics.csv").open() as handle:
