@@ -22,7 +22,7 @@ PHASE_DEFAULTS = {
     "vae": (2700, 2, 1e-3),
     "world-model": (3000, 16, 1e-3),
     "planner": (1200, 16, 1e-3),
-    "rewarder": (400, 16, 3e-4),
+    "rewarder": (1200, 16, 1e-3),
 }
 PHASE_HELP = {
     "vae": "phase 0 (cpu preset): fit the small causal VAE on procedural frames, then freeze it",
