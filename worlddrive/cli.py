@@ -92,7 +92,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         cli.parser.print_help()
         return 2
-    return int(handler(args) or 0)
+    try:
+        return int(handler(args) or 0)
+    except Exception as error:
+        # A bad --checkpoint / --init / --compare directory: name it, without a traceback. (Looked up
+        # lazily: the CLI does not import torch until a command needs it.)
+        checkpoint = sys.modules.get("model.checkpoint")
+        if checkpoint is not None and isinstance(error, checkpoint.CheckpointError):
+            print(f"worlddrive: {error}", file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

@@ -49,3 +49,9 @@ def test_bench_model_refuses_missing_cuda(capsys):
         return
     assert main(["bench", "model", "--device", "cuda", "--runs", "1"]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_a_bad_checkpoint_directory_is_named_without_a_traceback(capsys, tmp_path):
+    assert main(["bench", "model", "--checkpoint", str(tmp_path / "nowhere"), "--runs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("worlddrive: ") and "nowhere" in err and "Traceback" not in err
