@@ -15,9 +15,8 @@ from model.evaluation.cli import add_scoring_arguments
 DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
-# Per-phase defaults sized for the 2-core CPU curriculum: (steps, batch per replica, lr).
-# (steps, batch size, peak LR) per phase: the shipped checkpoint's schedules (README, Training; its
-# VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule).
+# (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules (README, Training;
+# its VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule).
 PHASE_DEFAULTS = {
     "vae": (2700, 2, 1e-3),
     "world-model": (3000, 16, 1e-3),

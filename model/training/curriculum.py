@@ -237,12 +237,13 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
 
 @dataclass(frozen=True)
 class CurriculumPlan:
-    """Per-phase step counts, batch sizes and learning rates of ``train all``."""
+    """Per-phase step counts, batch sizes and learning rates of ``train all`` (the defaults equal
+    ``model.training.cli.PHASE_DEFAULTS``, which the CLI passes in)."""
 
     vae: tuple[int, int, float] = (2700, 2, 1e-3)
     world_model: tuple[int, int, float] = (3000, 16, 1e-3)
     planner: tuple[int, int, float] = (1200, 16, 1e-3)
-    rewarder: tuple[int, int, float] = (400, 16, 3e-4)
+    rewarder: tuple[int, int, float] = (1200, 16, 1e-3)
     planner_warmup: int = 50  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
 
 
