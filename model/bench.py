@@ -34,7 +34,9 @@ def register(cli: Any) -> None:
     precision = parser.add_mutually_exclusive_group()
     precision.add_argument("--no-bf16", action="store_true", help="disable bf16 autocast")
     precision.add_argument(
-        "--bf16", action="store_true", help="bf16 autocast on (what the service runs on CPUs with AMX)"
+        "--bf16",
+        action="store_true",
+        help="bf16 autocast on (what the service runs on CPUs with AMX or AVX512-BF16)",
     )
     parser.add_argument(
         "--torchscript",

@@ -72,29 +72,51 @@ class BatchObserver(Protocol):
     def on_queue_depth(self, depth: int) -> None: ...
 
 
+class RecentTimes:
+    """A running quantile of the last ``window`` durations (the median while fewer than 10 are known,
+    so one spike among the warm-up's few runs cannot set it). Thread-safe."""
+
+    def __init__(self, window: int = 31, quantile: float = 0.5) -> None:
+        if not 0.0 <= quantile <= 1.0:
+            raise ValueError("quantile must be within [0, 1]")
+        self.quantile = quantile
+        self._samples: collections.deque[float] = collections.deque(maxlen=window)
+        self._estimate: float | None = None
+        self._lock = threading.Lock()
+
+    def observe(self, seconds: float) -> float:
+        """Record one duration; returns the new estimate."""
+        with self._lock:
+            self._samples.append(seconds)
+            ordered = sorted(self._samples)
+            quantile = self.quantile if len(ordered) >= 10 else 0.5
+            self._estimate = ordered[math.ceil(quantile * (len(ordered) - 1))]
+            return self._estimate
+
+    def estimate(self, default: float = 0.0) -> float:
+        """The current quantile, or ``default`` before any observation."""
+        with self._lock:
+            return default if self._estimate is None else self._estimate
+
+
 class BatchCostModel:
     """Expected execution time of a batch of ``n``: a running quantile per size over the last
-    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter; the
-    median while fewer than 10 runs are known), and a least-squares line through the sizes seen for
-    the others."""
+    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter; see
+    :class:`RecentTimes`), and a least-squares line through the sizes seen for the others."""
 
     def __init__(self, window: int = 31, quantile: float = 0.9) -> None:
         if not 0.0 <= quantile <= 1.0:
             raise ValueError("quantile must be within [0, 1]")
         self.window = window
         self.quantile = quantile
-        self._samples: dict[int, collections.deque[float]] = {}
+        self._samples: dict[int, RecentTimes] = {}
         self._estimate: dict[int, float] = {}
         self._lock = threading.Lock()
 
     def observe(self, size: int, seconds: float) -> None:
         with self._lock:
-            samples = self._samples.setdefault(size, collections.deque(maxlen=self.window))
-            samples.append(seconds)
-            ordered = sorted(samples)
-            # Few runs (the warm-up's): their median, or a single spike would set the estimate.
-            quantile = self.quantile if len(ordered) >= 10 else 0.5
-            self._estimate[size] = ordered[math.ceil(quantile * (len(ordered) - 1))]
+            samples = self._samples.setdefault(size, RecentTimes(self.window, self.quantile))
+            self._estimate[size] = samples.observe(seconds)
 
     def estimate(self, size: int) -> float:
         """Seconds for a batch of ``size``; 0 before any observation (admission is then optimistic)."""
@@ -244,28 +266,29 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         return len(self._queue)
 
     # ----------------------------------------------------------------- requests
-    def check_admission(self, deadline: float) -> None:
-        """Raise :class:`Rejected` now if a request with ``deadline`` would be refused.
+    def check_admission(self, deadline: float, lead_s: float = 0.0, ahead: int = 0) -> None:
+        """Raise :class:`Rejected` now if a request with ``deadline``, queued ``lead_s`` from now
+        behind ``ahead`` requests that are not queued yet, would be refused.
 
         Lets a caller shed load before it spends time parsing and decoding the request; ``submit``
         decides again when the request is actually queued.
         """
         with self._cond:
-            code, reason = self._refusal(time.monotonic(), deadline)
+            code, reason = self._refusal(time.monotonic(), deadline, lead_s, ahead)
         if code:
             if self.observer:
                 self.observer.on_rejected(code)
             raise Rejected(code, reason)
 
-    def _refusal(self, now: float, deadline: float) -> tuple[str, str]:
+    def _refusal(self, now: float, deadline: float, lead_s: float = 0.0, ahead: int = 0) -> tuple[str, str]:
         # Holding self._cond. An idle batcher always takes a request (it starts at once): the cost
         # model keeps learning, so one slow spell cannot leave it refusing everything on a stale estimate.
         if not self.accepting:
             return REJECT_NOT_ACCEPTING, "not accepting requests (starting or draining)"
         if len(self._queue) >= self.max_queue_size:
             return REJECT_QUEUE_FULL, f"{len(self._queue)} requests already queued"
-        finish = self._predicted_finish(now, len(self._queue), deadline)
-        idle = not self._queue and 0.0 in self._busy_until
+        finish = self._predicted_finish(now + lead_s, len(self._queue) + ahead, deadline)
+        idle = not self._queue and not ahead and 0.0 in self._busy_until
         if finish > deadline and (not idle or now >= deadline):
             return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
         return "", ""

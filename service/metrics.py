@@ -20,6 +20,7 @@ from prometheus_client import (
 
 # Seconds, around the 53 ms budget (serving-reference section 4).
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.04, 0.053, 0.075, 0.1, 0.2, 0.5, 1.0)
+REJECTED_BUCKETS_S = (0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.02, 0.053, 0.1, 0.5)
 BATCH_SIZE_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32)
 
 # `plan_requests_total{outcome}` values.
@@ -65,6 +66,12 @@ class PlanMetrics:
             "plan_request_duration_seconds",
             "server-side /plan time, handler entry to response (successful requests)",
             buckets=LATENCY_BUCKETS_S,
+            registry=registry,
+        )
+        self.rejected_duration = Histogram(
+            "plan_rejected_duration_seconds",
+            "server-side /plan time, handler entry to a 503 answer (overload, deadline, draining)",
+            buckets=REJECTED_BUCKETS_S,
             registry=registry,
         )
         self.decode = Histogram(

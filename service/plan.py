@@ -211,18 +211,19 @@ async def plan(
         assert engine is not None
 
         # 1. Prepare: parse and validate everything before queueing anything.
-        blobs, ego, k = await _read_request(request, settings.default_k)
+        with planner.preparing(arrival):
+            blobs, ego, k = await _read_request(request, settings.default_k)
 
-        def decode() -> tuple[list[np.ndarray], object]:
-            images = decode_frames(
-                blobs, "frames", NUM_HISTORY_FRAMES, settings.max_image_pixels, engine.image_size
-            )
-            return images, engine.prepare(images)
+            def decode() -> tuple[list[np.ndarray], object]:
+                images = decode_frames(
+                    blobs, "frames", NUM_HISTORY_FRAMES, settings.max_image_pixels, engine.image_size
+                )
+                return images, engine.prepare(images)
 
-        decode_began = time.monotonic()
-        images, frames = await run_in_threadpool(decode)
-        decode_s = time.monotonic() - decode_began
-        metrics.decode.observe(decode_s)
+            decode_began = time.monotonic()
+            images, frames = await run_in_threadpool(decode)
+            decode_s = time.monotonic() - decode_began
+            metrics.decode.observe(decode_s)
 
         # 2. Submit: the deadline is the budget from arrival; the client may only shorten it.
         work = asyncio.ensure_future(planner.submit(PlanInput(frames, ego.to_vector(), k), deadline))
@@ -249,6 +250,7 @@ async def plan(
         return JSONResponse(body)
     except Rejected as rejection:
         # Outcome already counted by the batcher.
+        metrics.rejected_duration.observe(time.monotonic() - arrival)
         retry = str(settings.retry_after_s)
         raise ApiError(503, rejection.code, rejection.reason, headers={"Retry-After": retry}) from rejection
     except (ApiError, InvalidInputError, StarletteHTTPException) as error:

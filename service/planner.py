@@ -11,16 +11,17 @@ reward, is re-taken within the slice).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from service.batcher import BatchCostModel, BatchStats, MicroBatcher
+from service.batcher import BatchCostModel, BatchStats, MicroBatcher, RecentTimes
 from service.metrics import PlanMetrics
 from service.schemas import SUB_SCORE_NAMES
 from service.settings import MAX_K, Settings
@@ -147,6 +148,11 @@ class PlanService:
         self.batcher: MicroBatcher[PlanInput, PlanResult] | None = None
         self.warmed_up = False
         self.load_seconds: float | None = None
+        # Handler entry to submit (body, parsing, decoding): the entry check's finish prediction
+        # starts that much later, so a request that submit would refuse is refused before its body
+        # is read, not after.
+        self.prepare_time = RecentTimes(window=63, quantile=0.5)
+        self._preparing = 0  # admitted requests not yet submitted (event loop only): they queue first
 
     async def start(self) -> None:
         began = time.perf_counter()
@@ -212,12 +218,24 @@ class PlanService:
         return True, "ok"
 
     def check_admission(self, deadline: float) -> None:
-        """Raise ``service.batcher.Rejected`` at once if a request with ``deadline`` would be refused."""
+        """Raise ``service.batcher.Rejected`` at once if a request with ``deadline``, arriving now,
+        would be refused once prepared: it queues after the requests being prepared, one recent
+        median preparation time from now."""
         if self.batcher is None:
             from service.batcher import REJECT_NOT_ACCEPTING, Rejected
 
             raise Rejected(REJECT_NOT_ACCEPTING, "the model is still loading")
-        self.batcher.check_admission(deadline)
+        self.batcher.check_admission(deadline, lead_s=self.prepare_time.estimate(), ahead=self._preparing)
+
+    @contextlib.contextmanager
+    def preparing(self, arrival: float) -> Iterator[None]:
+        """Wrap a request's preparation (body, parsing, decoding) after its admission check."""
+        self._preparing += 1
+        try:
+            yield
+            self.prepare_time.observe(time.monotonic() - arrival)
+        finally:
+            self._preparing -= 1
 
     async def submit(self, item: PlanInput, deadline: float) -> tuple[PlanResult, BatchStats]:
         """Queue one request; raises ``service.batcher.Rejected`` when it cannot be served in time."""

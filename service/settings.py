@@ -41,8 +41,8 @@ class Settings(BaseSettings):
     )
     autocast_bf16: bool | Literal["auto"] = Field(
         default="auto",
-        description="bf16 autocast for /plan: true, false, or auto (on where the CPU has AMX bf16 tiles or "
-        "on CUDA; there it is 1.3-1.6x faster than fp32 at batch 1-8; off on other CPUs)",
+        description="bf16 autocast for /plan: true, false, or auto (on CUDA and where the CPU has AMX tiles "
+        "or AVX512-BF16: there it was 1.3-1.8x faster than fp32 at batch 1-8; off on other CPUs)",
     )
     plan_torchscript: bool = Field(
         default=True,

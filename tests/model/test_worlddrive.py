@@ -178,3 +178,16 @@ def test_cached_constant_query_blocks_equal_the_uncached_path(cpu_model, plan_in
     torch.testing.assert_close(cached.imitation_logits, full.imitation_logits.detach(), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(cached.offsets, full.offsets.detach(), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(cached_rewards, full_rewards.detach(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("amx", "avx512_bf16", "expected"),
+    [(True, False, True), (False, True, True), (False, False, False)],
+)
+def test_fast_bf16_needs_native_bf16_matrix_instructions_on_cpu(monkeypatch, amx, avx512_bf16, expected):
+    from model.worlddrive import fast_bf16
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    assert fast_bf16(torch.device("cpu")) is expected
+    assert fast_bf16(torch.device("meta")) is False

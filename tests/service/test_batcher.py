@@ -399,6 +399,40 @@ async def test_admission_counts_a_free_second_worker():
         assert verdict is admitted, f"workers={workers}"
 
 
+def admitted(batcher: MicroBatcher, deadline: float, **kwargs) -> bool:
+    try:
+        batcher.check_admission(deadline, **kwargs)
+    except Rejected as rejection:
+        assert rejection.code == REJECT_DEADLINE
+        return False
+    return True
+
+
+@pytest.mark.asyncio
+async def test_admission_counts_requests_still_being_prepared_and_the_preparation_time():
+    # One worker, batches believed to take 250 ms. Idle, a request due in 300 ms is admitted; behind
+    # one request still being prepared (it will take the worker first) it is hopeless.
+    fn = Concurrency()
+    cost = BatchCostModel()
+    cost.observe(1, 0.25)
+    batcher = make(fn, max_batch_size=1, cost_model=cost)
+    try:
+        assert admitted(batcher, time.monotonic() + 0.3)
+        assert not admitted(batcher, time.monotonic() + 0.3, ahead=1)
+        assert admitted(batcher, time.monotonic() + 0.3, lead_s=0.2)  # idle: always admitted
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await wait_until(lambda: fn.active == 1)
+        # Busy until ~250 ms from now: queued at once it finishes at ~500 ms, queued 400 ms from now
+        # (a slow preparation) at ~650 ms.
+        assert admitted(batcher, time.monotonic() + 0.6)
+        assert not admitted(batcher, time.monotonic() + 0.6, lead_s=0.4)
+        fn.release.set()
+        await blocker
+    finally:
+        fn.release.set()
+        batcher.stop()
+
+
 @pytest.mark.asyncio
 async def test_many_requests_over_two_workers_each_get_their_own_result():
     fn = Recorder()

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+import pytest
 from fastapi.testclient import TestClient
 from service_testkit import form, frame_files, make_client, settings_for_tests
 
 from service.app import create_app
+from service.batcher import Rejected
 
 
 def metric(text: str, name: str, labels: str = "") -> float:
@@ -100,6 +103,22 @@ def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
         assert gc.get_freeze_count() > 0  # start-up objects are out of the collector's way
 
 
+def test_admission_at_entry_counts_the_requests_still_being_prepared(client):
+    # Idle, a request due in three batch-1 times is admitted; behind twenty requests whose bodies are
+    # still being read or decoded (they queue first), it is refused before its own body is read.
+    planner = client.app.state.planner
+    due = 3 * planner.batcher.cost.estimate(1)
+    planner.check_admission(time.monotonic() + due)
+    with contextlib.ExitStack() as preparing:
+        for _ in range(20):
+            preparing.enter_context(planner.preparing(time.monotonic()))
+        with pytest.raises(Rejected) as rejected:
+            planner.check_admission(time.monotonic() + due)
+    assert rejected.value.code == "deadline_unmeetable"
+    planner.check_admission(time.monotonic() + due)  # they left: admitted again
+    assert planner.prepare_time.estimate() > 0  # the twenty preparations were timed
+
+
 def test_overload_answers_503_at_once_and_serves_the_admitted(model):
     # One request at a time and a queue of one: a burst of twelve must overflow it.
     with make_client(model, max_batch_size=1, max_queue_size=1, warmup=False) as tight:
@@ -120,6 +139,7 @@ def test_overload_answers_503_at_once_and_serves_the_admitted(model):
         text = tight.get("/metrics").text
         assert metric(text, "plan_requests_total", '{outcome="rejected_queue_full"}') == codes.count(503)
         assert metric(text, "plan_requests_total", '{outcome="ok"}') == codes.count(200)
+        assert metric(text, "plan_rejected_duration_seconds_count") == codes.count(503)
 
 
 def test_draining_drops_readiness_and_refuses_new_work(model):
