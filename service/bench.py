@@ -107,6 +107,32 @@ def _metric_sum_count(base: str, name: str) -> tuple[float, float]:
     return values.get("sum", 0.0), values.get("count", 0.0)
 
 
+def _metric_buckets(base: str, name: str) -> dict[float, float]:
+    """Cumulative bucket counts of a Prometheus histogram, by upper bound (``+Inf`` included)."""
+    import httpx
+
+    text = httpx.get(f"{base}/metrics", timeout=10.0).text
+    prefix = f'{name}_bucket{{le="'
+    buckets = {}
+    for line in text.splitlines():
+        if line.startswith(prefix):
+            bound, _, value = line[len(prefix) :].partition('"} ')
+            buckets[float(bound)] = float(value)
+    return buckets
+
+
+def server_rejections(before: dict[float, float], after: dict[float, float]) -> dict[str, Any]:
+    """The 503s of one level as the server timed them (handler entry to answer), from two bucket reads."""
+    count = after.get(math.inf, 0.0) - before.get(math.inf, 0.0)
+    if not count:
+        return {"count": 0}
+
+    def within(bound: float) -> float:
+        return round((after.get(bound, 0.0) - before.get(bound, 0.0)) / count, 4)
+
+    return {"count": int(count), "within_1ms": within(0.001), "within_5ms": within(0.005)}
+
+
 def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
     """Batch-1 latency decomposition: client end-to-end vs the server's model and stage timings."""
     samples = asyncio.run(run_sequential(url, request, count))
@@ -250,12 +276,16 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
                 continue
             rate = target.search.capacity * factor
             before = _metric_sum_count(target.base, "plan_batch_size")
+            rejected_before = _metric_buckets(target.base, "plan_rejected_duration_seconds")
             duration = max(seconds, options.min_level_requests / rate)
             level = asyncio.run(run_level(f"{target.base}/plan", target.request, rate, duration, seed=101))
             after = _metric_sum_count(target.base, "plan_batch_size")
             summary = level.summary()
             batches = after[1] - before[1]
             summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
+            summary["server_503"] = server_rejections(
+                rejected_before, _metric_buckets(target.base, "plan_rejected_duration_seconds")
+            )
             results[target.label][name] = summary
             print(_level_line(target.label, summary), flush=True)
     return [results[t.label] for t in targets]
@@ -312,7 +342,7 @@ def _machine() -> dict[str, Any]:
 def _print_summary(report: dict[str, Any]) -> None:
     print("\n== summary", flush=True)
     header = f"{'config':<14}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
-    header += f"{'2x: 503 p99*':>13}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
+    header += f"{'2x: 503 p99*':>13}{'srv<=1ms**':>11}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
     print(header)
     for run_ in report["runs"]:
         half = run_.get("half_capacity", {})
@@ -328,10 +358,14 @@ def _print_summary(report: dict[str, Any]) -> None:
             f"{run_['label']:<14}{run_['capacity_rps']:>11}{g(half, 'ok_ms', 'p50'):>11}"
             f"{g(half, 'ok_ms', 'p90'):>8}{g(half, 'ok_ms', 'p99'):>8}{g(half, 'ok_ms', 'max'):>8}"
             f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_at_admission_ms', 'p99'):>13}"
-            f"{g(double, 'ok_ms', 'p99'):>10}"
+            f"{g(double, 'server_503', 'within_1ms'):>11}{g(double, 'ok_ms', 'p99'):>10}"
             f"{g(double, 'ok_fraction'):>8}"
             f"{overhead!s:>17}"
         )
-    print("* 503 answered at admission (queue_full, deadline_unmeetable), before any work")
+    print(
+        "* client-side p99 of the 503s refused for the queue or a predicted deadline miss "
+        "(queue_full, deadline_unmeetable: at entry before the body is read, or at submit after decoding)"
+    )
+    print("** fraction of the level's 503s the server answered within 1 ms of handler entry")
     if "capacity_ratio_on_vs_off" in report:
         print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")
