@@ -36,6 +36,7 @@ from service.lifecycle import Components
 from service.limits import BodyLimitMiddleware
 from service.metrics import PlanMetrics, new_registry
 from service.planner import PlanService
+from service.request_ids import add_request_ids
 from service.schemas import PlanJsonRequest
 from service.settings import Settings
 
@@ -93,10 +94,11 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
     app.include_router(web_router)  # the browser page at / and its helpers under /web/
 
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    if settings.api_keys:  # outermost: unauthenticated requests are refused before anything else
+    if settings.api_keys:  # unauthenticated requests are refused before anything else
         app.add_middleware(
             ApiKeyMiddleware, keys=settings.api_keys, public_paths=PUBLIC_PATHS | WEB_PUBLIC_PATHS
         )
+    add_request_ids(app)  # outermost of all: every answer, 401 and 413 included, has an X-Request-ID
     app.openapi = lambda: _openapi(app, bool(settings.api_keys))  # type: ignore[method-assign]
     return app
 

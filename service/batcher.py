@@ -159,6 +159,7 @@ class _Pending(Generic[PayloadT, ResultT]):
     deadline: float
     launched_at: float = field(default=0.0)
     probe: bool = False  # admitted to an idle batcher despite a pessimistic prediction
+    label: str | None = None  # names the request in log lines (the service: its X-Request-ID)
 
 
 def _send(item: _Pending, value: object, error: BaseException | None) -> None:
@@ -293,16 +294,24 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             return REJECT_DEADLINE, f"predicted to finish {1000 * (finish - deadline):.1f} ms late"
         return "", ""
 
-    async def submit(self, payload: PayloadT, deadline: float) -> tuple[ResultT, BatchStats]:
+    async def submit(
+        self, payload: PayloadT, deadline: float, label: str | None = None
+    ) -> tuple[ResultT, BatchStats]:
         """Run ``payload`` in a batch and return its result, or raise :class:`Rejected`.
 
-        ``deadline`` is a ``time.monotonic()`` instant. Cancelling the awaiting task (client left)
-        removes the request from its batch if it has not launched yet.
+        ``deadline`` is a ``time.monotonic()`` instant; ``label`` names the request if its batch
+        fails. Cancelling the awaiting task (client left) removes the request from its batch if it
+        has not launched yet.
         """
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         item = _Pending(
-            payload=payload, future=loop.create_future(), loop=loop, arrival=now, deadline=deadline
+            payload=payload,
+            future=loop.create_future(),
+            loop=loop,
+            arrival=now,
+            deadline=deadline,
+            label=label,
         )
         with self._cond:
             code, reason = self._refusal(now, deadline)
@@ -439,7 +448,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
 
     def _execute(self, worker: int, batch: list[_Pending[PayloadT, ResultT]]) -> None:
         began = time.perf_counter()
-        results = self._run_isolated([item.payload for item in batch])
+        results = self._run_isolated(batch)
         exec_s = time.perf_counter() - began
         self.cost.observe(len(batch), exec_s)
         with self._cond:
@@ -456,20 +465,25 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             formation = max(waits) if waits else 0.0
             self.observer.on_batch(len(batch), waits, formation, exec_s)
 
-    def _run_isolated(self, payloads: list[PayloadT]) -> list[ResultT | BaseException]:
+    def _run_isolated(self, items: list[_Pending[PayloadT, ResultT]]) -> list[ResultT | BaseException]:
         try:
-            results = list(self.run_batch(payloads))
-            if len(results) != len(payloads):
-                raise RuntimeError(f"run_batch returned {len(results)} results for {len(payloads)} inputs")
+            results = list(self.run_batch([item.payload for item in items]))
+            if len(results) != len(items):
+                raise RuntimeError(f"run_batch returned {len(results)} results for {len(items)} inputs")
             return results
         except Exception as error:
-            if len(payloads) == 1:
-                log.exception("%s: a request failed", self.name)
+            labels = ", ".join(item.label or "-" for item in items)
+            if len(items) == 1:
+                log.exception("%s: a request failed (request %s)", self.name, labels)
                 return [error]
             log.warning(
-                "%s: batch of %d failed (%s); running its requests alone", self.name, len(payloads), error
+                "%s: batch of %d failed (%s; requests %s); running its requests alone",
+                self.name,
+                len(items),
+                error,
+                labels,
             )
-            return [result for payload in payloads for result in self._run_isolated([payload])]
+            return [result for item in items for result in self._run_isolated([item])]
 
     def _reject(self, item: _Pending[PayloadT, ResultT], code: str, reason: str) -> None:
         if self.observer:

@@ -1,10 +1,12 @@
 """The service's one JSON error format, and the handlers that produce it for every error path.
 
-Every non-2xx answer has the body ``{"error": {"code": str, "field": str | null, "reason": str}}``:
+Every non-2xx answer has the body
+``{"error": {"code": str, "field": str | null, "reason": str, "request_id": str | null}}``:
 ``code`` is stable and machine-readable, ``field`` names the offending input (``frames[2]``,
 ``ego_status.velocity``, ``k``, the ``X-Deadline-Ms`` header ...) when there is one, ``reason`` is
-for people. Raise :class:`ApiError` (or ``model.types.InvalidInputError``, which becomes a 422) from
-any route; anything unexpected becomes a stable 500 without internals, logged with its traceback.
+for people, ``request_id`` is the request's ``X-Request-ID`` (see :mod:`service.request_ids`).
+Raise :class:`ApiError` (or ``model.types.InvalidInputError``, which becomes a 422) from any route;
+anything unexpected becomes a stable 500 without internals, logged with its traceback.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.types import InvalidInputError
+from service.request_ids import current_request_id
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +30,7 @@ class ErrorDetail(BaseModel):
     code: str
     field: str | None = None
     reason: str
+    request_id: str | None = None
 
 
 class ErrorResponse(BaseModel):
@@ -66,7 +70,7 @@ def error_response(
     field: str | None = None,
     headers: Mapping[str, str] | None = None,
 ) -> JSONResponse:
-    body = {"error": {"code": code, "field": field, "reason": reason}}
+    body = {"error": {"code": code, "field": field, "reason": reason, "request_id": current_request_id()}}
     return JSONResponse(body, status_code=status_code, headers=dict(headers or {}))
 
 

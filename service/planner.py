@@ -23,6 +23,7 @@ import numpy as np
 
 from service.batcher import BatchCostModel, BatchStats, MicroBatcher, RecentTimes
 from service.metrics import PlanMetrics
+from service.request_ids import current_request_id
 from service.schemas import SUB_SCORE_NAMES
 from service.settings import MAX_K, Settings
 
@@ -243,4 +244,4 @@ class PlanService:
             from service.batcher import REJECT_NOT_ACCEPTING, Rejected
 
             raise Rejected(REJECT_NOT_ACCEPTING, "the model is still loading")
-        return await self.batcher.submit(item, deadline)
+        return await self.batcher.submit(item, deadline, label=current_request_id())

@@ -222,14 +222,14 @@ async def test_cancelled_requests_are_dropped_before_launch():
 
 
 @pytest.mark.asyncio
-async def test_one_bad_input_does_not_fail_its_batch_mates():
+async def test_one_bad_input_does_not_fail_its_batch_mates(caplog):
     fn = Recorder()
     fn.release.clear()
     batcher = make(fn, max_batch_size=4, max_wait_s=0.05)
     try:
         blocker = asyncio.ensure_future(batcher.submit(1, far()))
         await asyncio.to_thread(fn.entered.wait, 5)
-        mates = [asyncio.ensure_future(batcher.submit(p, far())) for p in (2, -1, 3)]
+        mates = [asyncio.ensure_future(batcher.submit(p, far(), label=f"req-{p}")) for p in (2, -1, 3)]
         await wait_until(lambda: batcher.queue_depth == 3)
         fn.release.set()
         await blocker
@@ -242,6 +242,9 @@ async def test_one_bad_input_does_not_fail_its_batch_mates():
     assert outcomes[2][0] == pytest.approx(fn.expected(3))
     assert [2, -1, 3] in fn.batches  # tried together first, then alone
     assert [2] in fn.batches and [-1] in fn.batches and [3] in fn.batches
+    # The log names the requests: the batch's members, then the one that failed alone.
+    assert "requests req-2, req--1, req-3" in caplog.text
+    assert "a request failed (request req--1)" in caplog.text
 
 
 @pytest.mark.asyncio
