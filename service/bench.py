@@ -121,16 +121,25 @@ def _metric_buckets(base: str, name: str) -> dict[float, float]:
     return buckets
 
 
-def server_rejections(before: dict[float, float], after: dict[float, float]) -> dict[str, Any]:
-    """The 503s of one level as the server timed them (handler entry to answer), from two bucket reads."""
+def bucket_fractions(
+    before: dict[float, float], after: dict[float, float], bounds: dict[str, float]
+) -> dict[str, Any]:
+    """What one level added to a histogram, from two bucket reads: the count, and for each named
+    bound the fraction at or under the largest bucket bound that does not exceed it."""
     count = after.get(math.inf, 0.0) - before.get(math.inf, 0.0)
     if not count:
         return {"count": 0}
+    out: dict[str, Any] = {"count": int(count)}
+    for name, bound in bounds.items():
+        edge = max((b for b in after if b <= bound), default=None)
+        added = 0.0 if edge is None else after[edge] - before.get(edge, 0.0)
+        out[name] = round(added / count, 4)
+    return out
 
-    def within(bound: float) -> float:
-        return round((after.get(bound, 0.0) - before.get(bound, 0.0)) / count, 4)
 
-    return {"count": int(count), "within_1ms": within(0.001), "within_5ms": within(0.005)}
+def server_rejections(before: dict[float, float], after: dict[float, float]) -> dict[str, Any]:
+    """The 503s of one level as the server timed them (handler entry to answer)."""
+    return bucket_fractions(before, after, {"within_1ms": 0.001, "within_5ms": 0.005})
 
 
 def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
@@ -277,6 +286,7 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             rate = target.search.capacity * factor
             before = _metric_sum_count(target.base, "plan_batch_size")
             rejected_before = _metric_buckets(target.base, "plan_rejected_duration_seconds")
+            ok_before = _metric_buckets(target.base, "plan_request_duration_seconds")
             duration = max(seconds, options.min_level_requests / rate)
             level = asyncio.run(run_level(f"{target.base}/plan", target.request, rate, duration, seed=101))
             after = _metric_sum_count(target.base, "plan_batch_size")
@@ -285,6 +295,13 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
             summary["server_503"] = server_rejections(
                 rejected_before, _metric_buckets(target.base, "plan_rejected_duration_seconds")
+            )
+            # The 200s as the server timed them: a gap to the client's view is time outside the
+            # handler (HTTP, the event loop's backlog, the generator on the same CPU).
+            summary["server_200"] = bucket_fractions(
+                ok_before,
+                _metric_buckets(target.base, "plan_request_duration_seconds"),
+                {"within_budget": options.budget_ms / 1000},
             )
             results[target.label][name] = summary
             print(_level_line(target.label, summary), flush=True)
@@ -342,7 +359,8 @@ def _machine() -> dict[str, Any]:
 def _print_summary(report: dict[str, Any]) -> None:
     print("\n== summary", flush=True)
     header = f"{'config':<14}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
-    header += f"{'2x: 503 p99*':>13}{'srv<=1ms**':>11}{'adm. p99':>10}{'ok%':>8}{'batch1 overhead':>17}"
+    header += f"{'2x: 503 p99*':>13}{'srv<=1ms**':>11}{'adm. p99':>10}{'srv<=slo***':>12}{'ok%':>8}"
+    header += f"{'batch1 overhead':>17}"
     print(header)
     for run_ in report["runs"]:
         half = run_.get("half_capacity", {})
@@ -359,6 +377,7 @@ def _print_summary(report: dict[str, Any]) -> None:
             f"{g(half, 'ok_ms', 'p90'):>8}{g(half, 'ok_ms', 'p99'):>8}{g(half, 'ok_ms', 'max'):>8}"
             f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_at_admission_ms', 'p99'):>13}"
             f"{g(double, 'server_503', 'within_1ms'):>11}{g(double, 'ok_ms', 'p99'):>10}"
+            f"{g(double, 'server_200', 'within_budget'):>12}"
             f"{g(double, 'ok_fraction'):>8}"
             f"{overhead!s:>17}"
         )
@@ -367,5 +386,6 @@ def _print_summary(report: dict[str, Any]) -> None:
         "(queue_full, deadline_unmeetable: at entry before the body is read, or at submit after decoding)"
     )
     print("** fraction of the level's 503s the server answered within 1 ms of handler entry")
+    print("*** fraction of the level's 200s the server answered within the budget (handler entry to answer)")
     if "capacity_ratio_on_vs_off" in report:
         print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")

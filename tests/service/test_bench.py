@@ -9,7 +9,14 @@ from pathlib import Path
 import pytest
 from service_testkit import make_client
 
-from service.bench import BenchOptions, CapacitySearch, bench_targets, make_target, server_rejections
+from service.bench import (
+    BenchOptions,
+    CapacitySearch,
+    bench_targets,
+    bucket_fractions,
+    make_target,
+    server_rejections,
+)
 from service.loadgen import LevelResult, Sample
 
 sys.path.insert(0, str(Path(__file__).parents[1]))  # tests/live_server.py
@@ -44,11 +51,13 @@ def test_a_level_with_a_refusal_beyond_the_percentile_fails_the_search():
     assert search.capacity == 0.0 and search.rate == 10.0 / 1.6
 
 
-def test_server_rejections_are_read_from_the_bucket_difference():
+def test_server_timings_are_read_from_the_bucket_difference():
     before = {0.001: 2.0, 0.005: 3.0, float("inf"): 4.0}
     after = {0.001: 10.0, 0.005: 12.0, float("inf"): 14.0}
     assert server_rejections(before, after) == {"count": 10, "within_1ms": 0.8, "within_5ms": 0.9}
     assert server_rejections(after, after) == {"count": 0}
+    # A bound between bucket edges counts up to the edge below it; none below: 0.
+    assert bucket_fractions(before, after, {"a": 0.004, "b": 0.0005}) == {"count": 10, "a": 0.8, "b": 0.0}
 
 
 def test_every_step_runs_against_a_real_server(model):
@@ -74,3 +83,4 @@ def test_every_step_runs_against_a_real_server(model):
             step = result[name]
             assert step["requests"] >= 10 and sum(step["outcomes"].values()) == step["requests"]
             assert step["server_503"]["count"] == step["outcomes"].get("503", 0)
+            assert step["server_200"]["count"] == step["outcomes"].get("200", 0)
