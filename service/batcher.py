@@ -336,7 +336,7 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
     def _predicted_finish(self, now: float, position: int, deadline: float) -> float:
         # Holding self._cond. The requests ahead go out in batches as large as still fit before the
         # deadline (as _next_batch forms them), each to the worker that frees up first.
-        free_at = sorted(max(now, busy) for busy in self._busy_until)
+        free_at = sorted(self._expected_free(now, busy) for busy in self._busy_until)
         start = free_at[0]
         size = self.max_batch_size
         while size > 1 and self.cost.estimate(size) > deadline - start:
@@ -347,6 +347,15 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             free_at.sort()
             ahead -= size
         return free_at[0] + self.cost.estimate(ahead + 1)
+
+    @staticmethod
+    def _expected_free(now: float, busy_until: float) -> float:
+        # An idle worker is free now, a busy one at its batch's predicted end. One whose batch has
+        # already overrun that end is not free now: expect it to overrun as much again (a stalled
+        # worker is then counted on later and later, instead of at once).
+        if busy_until == 0.0:
+            return now
+        return busy_until if busy_until > now else now + (now - busy_until)
 
     # ----------------------------------------------------------------- warm-up
     def calibrate(self, make_payload: Callable[[int], PayloadT], repeats: int = 3) -> dict[int, float]:

@@ -437,6 +437,28 @@ async def test_admission_counts_requests_still_being_prepared_and_the_preparatio
 
 
 @pytest.mark.asyncio
+async def test_a_worker_past_its_predicted_end_is_not_counted_as_free():
+    # Batches believed to take 50 ms; the running one is held for 150 ms. Overrunning by 100 ms, the
+    # worker is expected to need about as long again: a request due in 100 ms is hopeless, one due
+    # in 300 ms is admitted. (Counted as free at once, the first would have been admitted too.)
+    fn = Concurrency()
+    cost = BatchCostModel()
+    cost.observe(1, 0.05)
+    batcher = make(fn, max_batch_size=1, cost_model=cost)
+    try:
+        blocker = asyncio.ensure_future(batcher.submit(1, far()))
+        await wait_until(lambda: fn.active == 1)
+        await asyncio.sleep(0.15)
+        assert not admitted(batcher, time.monotonic() + 0.1)
+        assert admitted(batcher, time.monotonic() + 0.3)
+        fn.release.set()
+        await blocker
+    finally:
+        fn.release.set()
+        batcher.stop()
+
+
+@pytest.mark.asyncio
 async def test_many_requests_over_two_workers_each_get_their_own_result():
     fn = Recorder()
     batcher = make(fn, max_batch_size=3, workers=2, max_wait_s=0.001)
