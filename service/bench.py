@@ -50,7 +50,8 @@ class BenchOptions:
     min_search_requests: int = 200  # a level lasts at least this many arrivals: its p99 is then its
     # second-worst answer, not the worst (with 60, one slow answer failed a level)
     min_level_requests: int = 300
-    search_steps: int = 10
+    search_steps: int = 12
+    confirm_misses: bool = True  # a missed level is run again; its rate fails only if both miss
     overhead_requests: int = 60
     k: int = 5
     frame_height: int = 256
@@ -165,7 +166,13 @@ def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
 
 class CapacitySearch:
     """Highest offered rate whose SLO p99 (every non-200 a miss) stays within the budget: a geometric
-    ramp up to the first miss (or down to the first pass), then bisection to within 8 %."""
+    ramp up to the first miss (or down to the first pass), then bisection to within 8 %.
+
+    With ``confirm_misses`` a missed level is run once more at the same rate, and the rate fails
+    only if that run misses too. A level's p99 is its second-worst of 200 answers, so one stall of
+    a shared machine otherwise ends the ramp: on the 2-core test machine, unconfirmed searches of
+    the same server gave 11.9-37.0 req/s.
+    """
 
     def __init__(self, start_rps: float, options: BenchOptions) -> None:
         self.options = options
@@ -173,6 +180,7 @@ class CapacitySearch:
         self.passed: float | None = None
         self.failed: float | None = None
         self.levels: list[dict[str, Any]] = []
+        self._confirming = False  # the next level reruns a miss
 
     @property
     def capacity(self) -> float:
@@ -183,13 +191,19 @@ class CapacitySearch:
         summary = result.summary()
         ok = result.slo_percentile_ms(99) <= self.options.budget_ms
         summary["meets_slo"] = ok
+        summary["confirming"] = self._confirming
         self.levels.append(summary)
         rate = self.rate
+        out_of_steps = len(self.levels) >= self.options.search_steps
+        if not ok and self.options.confirm_misses and not self._confirming and not out_of_steps:
+            self._confirming = True  # same rate once more
+            return summary
+        self._confirming = False
         if ok:
             self.passed = rate
         else:
             self.failed = rate
-        if len(self.levels) >= self.options.search_steps:
+        if out_of_steps:
             self.rate = None
         elif self.failed is None:
             self.rate = rate * 1.35

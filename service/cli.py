@@ -29,7 +29,13 @@ def register(cli) -> None:
     bench.add_argument(
         "--search-seconds", type=float, default=6.0, help="duration of each capacity-search level"
     )
-    bench.add_argument("--search-steps", type=int, default=10)
+    bench.add_argument("--search-steps", type=int, default=12, help="levels at most, reruns included")
+    bench.add_argument(
+        "--no-confirm-misses",
+        dest="confirm_misses",
+        action="store_false",
+        help="end the ramp at the first missed level instead of running it once more",
+    )
     bench.add_argument("--overhead-requests", type=int, default=60)
     bench.add_argument("--k", type=int, default=5)
     bench.add_argument("--frame-size", default="256x512", help="HxW of the JPEG frames sent")
@@ -85,6 +91,7 @@ def _bench_plan(args: argparse.Namespace) -> int:
         search_level_s=args.search_seconds,
         level_s=args.level_seconds,
         search_steps=args.search_steps,
+        confirm_misses=args.confirm_misses,
         overhead_requests=args.overhead_requests,
         k=args.k,
         frame_height=height,

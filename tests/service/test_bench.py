@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -31,7 +32,7 @@ def level(rate: float, latencies_ms: list[float], status: int = 200) -> LevelRes
 
 def test_capacity_search_ramps_to_the_first_miss_then_bisects():
     # A server whose p99 stays at 30 ms up to 20 req/s and is 80 ms beyond.
-    options = BenchOptions(search_steps=20)
+    options = BenchOptions(search_steps=20, confirm_misses=False)
     search = CapacitySearch(8.0, options)
     offered = []
     while search.rate is not None:
@@ -43,8 +44,21 @@ def test_capacity_search_ramps_to_the_first_miss_then_bisects():
     assert search.failed is not None and search.failed / search.capacity < 1.08
 
 
-def test_a_level_with_a_refusal_beyond_the_percentile_fails_the_search():
+def test_a_missed_level_is_confirmed_before_the_ramp_ends():
     search = CapacitySearch(10.0, BenchOptions())
+    search.record(level(10.0, [30.0] * 200))
+    assert search.rate == 10.0 * 1.35
+    assert search.record(level(13.5, [80.0] * 200))["meets_slo"] is False  # one stall...
+    assert search.rate == 13.5 and search.failed is None  # ...is run again at the same rate
+    assert search.record(level(13.5, [30.0] * 200))["confirming"] is True
+    assert search.passed == 13.5 and search.rate == 13.5 * 1.35  # it passed: the ramp goes on
+    search.record(level(search.rate, [80.0] * 200))
+    search.record(level(search.rate, [80.0] * 200))  # missed twice: the rate fails
+    assert search.failed == 13.5 * 1.35 and search.rate == math.sqrt(13.5 * 13.5 * 1.35)
+
+
+def test_a_level_with_a_refusal_beyond_the_percentile_fails_the_search():
+    search = CapacitySearch(10.0, BenchOptions(confirm_misses=False))
     answers = level(10.0, [20.0] * 196)
     answers.samples += level(10.0, [1.0] * 4, status=503).samples  # 2 % refused: p99 is a miss
     assert search.record(answers)["meets_slo"] is False
