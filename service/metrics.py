@@ -97,6 +97,11 @@ class PlanMetrics:
         )
         self.queue_depth = Gauge("plan_queue_depth", "requests waiting for a batch", registry=registry)
         self.inflight = Gauge("plan_inflight", "/plan requests being handled", registry=registry)
+        self.loop_lag = Gauge(
+            "plan_event_loop_lag_seconds",
+            "worst event-loop lag of the last 50 ms, taken off each /plan deadline",
+            registry=registry,
+        )
         self.dropped_cancelled = Counter(
             "plan_dropped_cancelled",
             "queued requests dropped at launch because their client left",

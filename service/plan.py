@@ -205,7 +205,9 @@ async def plan(
             if deadline_ms is None
             else min(deadline_ms, settings.latency_budget_ms)
         )
-        deadline = arrival + (budget_ms - settings.response_margin_ms) / 1000
+        # On a saturated CPU the handler starts late: that wait counts against the budget too.
+        lag = planner.loop_lag.current()
+        deadline = arrival + (budget_ms - settings.response_margin_ms) / 1000 - lag
         planner.check_admission(deadline)
         engine = planner.engine
         assert engine is not None

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from service.batcher import BatchCostModel, BatchStats, MicroBatcher, RecentTimes
+from service.loop_lag import LoopLagMonitor
 from service.metrics import PlanMetrics
 from service.request_ids import current_request_id
 from service.schemas import SUB_SCORE_NAMES
@@ -154,12 +155,15 @@ class PlanService:
         # is read, not after.
         self.prepare_time = RecentTimes(window=63, quantile=0.5)
         self._preparing = 0  # admitted requests not yet submitted (event loop only): they queue first
+        self.loop_lag = LoopLagMonitor(on_change=metrics.loop_lag.set)
 
     async def start(self) -> None:
         began = time.perf_counter()
         await asyncio.to_thread(self._load_and_warm)
         assert self.batcher is not None
         self.batcher.start()
+        if self.settings.loop_lag_shedding:
+            self.loop_lag.start()
         self.load_seconds = time.perf_counter() - began
         self.metrics.model_ready.set(1)
         log.info(
@@ -204,6 +208,7 @@ class PlanService:
 
     async def stop(self) -> None:
         self.metrics.model_ready.set(0)
+        await self.loop_lag.stop()
         if self.batcher is not None:
             await asyncio.to_thread(self.batcher.stop, self.settings.drain_timeout_s)
 

@@ -89,6 +89,11 @@ class Settings(BaseSettings):
         "higher refuses earlier (fewer late answers, more 503s); the median refused requests that would "
         "have made it less often on the 2-core machine",
     )
+    loop_lag_shedding: bool = Field(
+        default=True,
+        description="take the event loop's recent worst lag (a 5 ms ticker) off each /plan deadline: on a "
+        "saturated CPU a request's handler starts late, and admission should count that wait",
+    )
     max_queue_size: int = Field(
         default=64, ge=1, description="queued /plan requests beyond which 503 at once"
     )
