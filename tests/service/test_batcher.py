@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 import time
 
@@ -411,29 +412,45 @@ def admitted(batcher: MicroBatcher, deadline: float, **kwargs) -> bool:
     return True
 
 
-@pytest.mark.asyncio
-async def test_admission_counts_requests_still_being_prepared_and_the_preparation_time():
-    # One worker, batches believed to take 250 ms. Idle, a request due in 300 ms is admitted; behind
-    # one request still being prepared (it will take the worker first) it is hopeless.
+def one_worker(batch_s: float) -> tuple[Concurrency, MicroBatcher]:
+    """A started one-worker batcher (batch 1) whose batches are believed to take ``batch_s``."""
     fn = Concurrency()
     cost = BatchCostModel()
-    cost.observe(1, 0.25)
-    batcher = make(fn, max_batch_size=1, cost_model=cost)
+    cost.observe(1, batch_s)
+    return fn, make(fn, max_batch_size=1, cost_model=cost)
+
+
+@contextlib.asynccontextmanager
+async def one_batch_running(batch_s: float):
+    """``one_worker(batch_s)`` with one batch held running on it; yields the batcher."""
+    fn, batcher = one_worker(batch_s)
     try:
-        assert admitted(batcher, time.monotonic() + 0.3)
-        assert not admitted(batcher, time.monotonic() + 0.3, ahead=1)
-        assert admitted(batcher, time.monotonic() + 0.3, lead_s=0.2)  # idle: always admitted
         blocker = asyncio.ensure_future(batcher.submit(1, far()))
         await wait_until(lambda: fn.active == 1)
-        # Busy until ~250 ms from now: queued at once it finishes at ~500 ms, queued 400 ms from now
-        # (a slow preparation) at ~650 ms.
-        assert admitted(batcher, time.monotonic() + 0.6)
-        assert not admitted(batcher, time.monotonic() + 0.6, lead_s=0.4)
+        yield batcher
         fn.release.set()
         await blocker
     finally:
         fn.release.set()
         batcher.stop()
+
+
+@pytest.mark.asyncio
+async def test_admission_counts_requests_still_being_prepared_and_the_preparation_time():
+    # One worker, batches believed to take 250 ms. Idle, a request due in 300 ms is admitted; behind
+    # one request still being prepared (it will take the worker first) it is hopeless.
+    _, idle = one_worker(0.25)
+    try:
+        assert admitted(idle, time.monotonic() + 0.3)
+        assert not admitted(idle, time.monotonic() + 0.3, ahead=1)
+        assert admitted(idle, time.monotonic() + 0.3, lead_s=0.2)  # idle: always admitted
+    finally:
+        idle.stop()
+    async with one_batch_running(0.25) as busy:
+        # Busy until ~250 ms from now: queued at once it finishes at ~500 ms, queued 400 ms from now
+        # (a slow preparation) at ~650 ms.
+        assert admitted(busy, time.monotonic() + 0.6)
+        assert not admitted(busy, time.monotonic() + 0.6, lead_s=0.4)
 
 
 @pytest.mark.asyncio
@@ -441,21 +458,10 @@ async def test_a_worker_past_its_predicted_end_is_not_counted_as_free():
     # Batches believed to take 50 ms; the running one is held for 150 ms. Overrunning by 100 ms, the
     # worker is expected to need about as long again: a request due in 100 ms is hopeless, one due
     # in 300 ms is admitted. (Counted as free at once, the first would have been admitted too.)
-    fn = Concurrency()
-    cost = BatchCostModel()
-    cost.observe(1, 0.05)
-    batcher = make(fn, max_batch_size=1, cost_model=cost)
-    try:
-        blocker = asyncio.ensure_future(batcher.submit(1, far()))
-        await wait_until(lambda: fn.active == 1)
+    async with one_batch_running(0.05) as busy:
         await asyncio.sleep(0.15)
-        assert not admitted(batcher, time.monotonic() + 0.1)
-        assert admitted(batcher, time.monotonic() + 0.3)
-        fn.release.set()
-        await blocker
-    finally:
-        fn.release.set()
-        batcher.stop()
+        assert not admitted(busy, time.monotonic() + 0.1)
+        assert admitted(busy, time.monotonic() + 0.3)
 
 
 @pytest.mark.asyncio
