@@ -96,10 +96,14 @@ def _get_json(url: str) -> dict[str, Any]:
     return httpx.get(url, timeout=10.0).json()
 
 
-def _metric_sum_count(base: str, name: str) -> tuple[float, float]:
+def _metrics_text(base: str) -> str:
     import httpx
 
-    text = httpx.get(f"{base}/metrics", timeout=10.0).text
+    return httpx.get(f"{base}/metrics", timeout=10.0).text
+
+
+def _metric_sum_count(text: str, name: str) -> tuple[float, float]:
+    """Sum and count of a Prometheus histogram in an exposition ``text``."""
     values = {}
     for line in text.splitlines():
         if line.startswith(f"{name}_sum ") or line.startswith(f"{name}_count "):
@@ -108,11 +112,8 @@ def _metric_sum_count(base: str, name: str) -> tuple[float, float]:
     return values.get("sum", 0.0), values.get("count", 0.0)
 
 
-def _metric_buckets(base: str, name: str) -> dict[float, float]:
+def _metric_buckets(text: str, name: str) -> dict[float, float]:
     """Cumulative bucket counts of a Prometheus histogram, by upper bound (``+Inf`` included)."""
-    import httpx
-
-    text = httpx.get(f"{base}/metrics", timeout=10.0).text
     prefix = f'{name}_bucket{{le="'
     buckets = {}
     for line in text.splitlines():
@@ -170,8 +171,8 @@ class CapacitySearch:
 
     With ``confirm_misses`` a missed level is run once more at the same rate, and the rate fails
     only if that run misses too. A level's p99 is its second-worst of 200 answers, so one stall of
-    a shared machine otherwise ends the ramp: on the 2-core test machine, unconfirmed searches of
-    the same server gave 11.9-37.0 req/s.
+    a shared machine otherwise ends the ramp: on the 2-core test machine, four unconfirmed searches
+    of the same defaults gave 17.2-37.0 req/s.
     """
 
     def __init__(self, start_rps: float, options: BenchOptions) -> None:
@@ -298,25 +299,24 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             if target.search.capacity <= 0:
                 continue
             rate = target.search.capacity * factor
-            before = _metric_sum_count(target.base, "plan_batch_size")
-            rejected_before = _metric_buckets(target.base, "plan_rejected_duration_seconds")
-            ok_before = _metric_buckets(target.base, "plan_request_duration_seconds")
+            metrics_before = _metrics_text(target.base)
             duration = max(seconds, options.min_level_requests / rate)
             level = asyncio.run(run_level(f"{target.base}/plan", target.request, rate, duration, seed=101))
-            after = _metric_sum_count(target.base, "plan_batch_size")
+            metrics_after = _metrics_text(target.base)
             summary = level.summary()
+            before, after = (_metric_sum_count(t, "plan_batch_size") for t in (metrics_before, metrics_after))
             batches = after[1] - before[1]
             summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
-            summary["server_503"] = server_rejections(
-                rejected_before, _metric_buckets(target.base, "plan_rejected_duration_seconds")
+            rejected = (
+                _metric_buckets(t, "plan_rejected_duration_seconds") for t in (metrics_before, metrics_after)
             )
+            summary["server_503"] = server_rejections(*rejected)
             # The 200s as the server timed them: a gap to the client's view is time outside the
             # handler (HTTP, the event loop's backlog, the generator on the same CPU).
-            summary["server_200"] = bucket_fractions(
-                ok_before,
-                _metric_buckets(target.base, "plan_request_duration_seconds"),
-                {"within_budget": options.budget_ms / 1000},
+            answered = (
+                _metric_buckets(t, "plan_request_duration_seconds") for t in (metrics_before, metrics_after)
             )
+            summary["server_200"] = bucket_fractions(*answered, {"within_budget": options.budget_ms / 1000})
             results[target.label][name] = summary
             print(_level_line(target.label, summary), flush=True)
     return [results[t.label] for t in targets]
