@@ -16,7 +16,8 @@ DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
 # (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules (README, Training;
-# its VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule).
+# its VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule). Also the
+# defaults of ``model.training.curriculum.CurriculumPlan``.
 PHASE_DEFAULTS = {
     "vae": (2700, 2, 1e-3),
     "world-model": (3000, 16, 1e-3),

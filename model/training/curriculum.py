@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.training.cli import PHASE_DEFAULTS  # torch-free: the CLI imports this module lazily
 from model.training.distributed import DistributedContext, barrier, setup, teardown
 from model.training.trainer import TrainConfig, train
 
@@ -237,13 +238,13 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
 
 @dataclass(frozen=True)
 class CurriculumPlan:
-    """Per-phase step counts, batch sizes and learning rates of ``train all`` (the defaults equal
-    ``model.training.cli.PHASE_DEFAULTS``, which the CLI passes in)."""
+    """Per-phase step counts, batch sizes and learning rates of ``train all``; the defaults are the
+    one table of per-phase defaults, ``model.training.cli.PHASE_DEFAULTS``."""
 
-    vae: tuple[int, int, float] = (2700, 2, 1e-3)
-    world_model: tuple[int, int, float] = (3000, 16, 1e-3)
-    planner: tuple[int, int, float] = (1200, 16, 1e-3)
-    rewarder: tuple[int, int, float] = (1200, 16, 1e-3)
+    vae: tuple[int, int, float] = PHASE_DEFAULTS["vae"]
+    world_model: tuple[int, int, float] = PHASE_DEFAULTS["world-model"]
+    planner: tuple[int, int, float] = PHASE_DEFAULTS["planner"]
+    rewarder: tuple[int, int, float] = PHASE_DEFAULTS["rewarder"]
     planner_warmup: int = 50  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
 
 
