@@ -84,6 +84,12 @@ class WorldDriveConfig:
     # Runtime defaults that callers read (not architecture, but preset-specific).
     default_simulation_steps: int = 50
     max_plan_batch: int = 8
+    # TA-DiT: also add the mean trajectory token to the timestep embedding (diffusers'
+    # ``TimestepEmbedding(cond_proj_dim=...)``), so the trajectory modulates every block's adaLN as
+    # well as joining attention. Not in the paper (its trajectory enters as tokens only); off in
+    # both presets unless a checkpoint's config turns it on (``worlddrive train world-model
+    # --trajectory-adaln``).
+    dit_trajectory_adaln: bool = False
     scheduler: dict[str, Any] = field(default_factory=lambda: dict(COGVIDEOX_SCHEDULER))
 
     def __post_init__(self) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXTransformer3DModel
+from diffusers.models.embeddings import TimestepEmbedding
 from torch import nn
 
 from model.presets import (
@@ -29,12 +30,13 @@ from model.presets import (
 
 TOTAL_LATENT_FRAMES = HISTORY_LATENT_FRAMES + FUTURE_LATENT_FRAMES  # 5
 SAMPLERS = ("dpm", "ddim")
+TRAJECTORY_EMBEDDING_WEIGHT = "time_embedding.cond_proj.weight"
 
 
 def build_transformer(config: WorldDriveConfig) -> CogVideoXTransformer3DModel:
     """A randomly initialised CogVideoX transformer with the preset's TA-DiT shape."""
     latent_h, latent_w = config.world_model_latent_size
-    return CogVideoXTransformer3DModel(
+    transformer = CogVideoXTransformer3DModel(
         num_attention_heads=config.dit_heads,
         attention_head_dim=config.dit_head_dim,
         in_channels=2 * LATENT_CHANNELS,
@@ -50,6 +52,29 @@ def build_transformer(config: WorldDriveConfig) -> CogVideoXTransformer3DModel:
         max_text_seq_length=config.topk,
         use_rotary_positional_embeddings=False,
     )
+    if config.dit_trajectory_adaln:
+        add_trajectory_embedding(transformer, config.trajectory_dim)
+    return transformer
+
+
+def add_trajectory_embedding(transformer: CogVideoXTransformer3DModel, trajectory_dim: int) -> None:
+    """Give the timestep embedding a trajectory input: ``emb = MLP(sinusoid(t) + W c_mean)``.
+
+    diffusers' ``TimestepEmbedding`` with ``cond_proj_dim``; the existing timestep MLP is kept and the
+    new projection W starts at zero, so the transformer computes the same function until trained.
+    """
+    old = transformer.time_embedding
+    if old.cond_proj is not None:
+        return
+    new = TimestepEmbedding(
+        old.linear_1.in_features,
+        old.linear_2.out_features,
+        transformer.config.timestep_activation_fn,
+        cond_proj_dim=trajectory_dim,
+    ).to(device=old.linear_1.weight.device, dtype=old.linear_1.weight.dtype)
+    new.load_state_dict(old.state_dict(), strict=False)
+    nn.init.zeros_(new.cond_proj.weight)
+    transformer.time_embedding = new
 
 
 def make_scheduler(
@@ -103,10 +128,13 @@ class TrajectoryAwareDiT(nn.Module):
     ) -> torch.Tensor:
         """noisy, condition (B, 5, 16, h, w); tokens (B, K, D); timestep (B,) -> v (B, 5, 16, h, w)."""
         model_input = torch.cat([noisy, condition.to(noisy.dtype)], dim=2)
+        tokens = tokens.to(noisy.dtype)
+        pooled = tokens.mean(dim=1) if self.transformer.time_embedding.cond_proj is not None else None
         return self.transformer(
             hidden_states=model_input,
-            encoder_hidden_states=tokens.to(noisy.dtype),
+            encoder_hidden_states=tokens,
             timestep=timestep,
+            timestep_cond=pooled,
             return_dict=False,
         )[0]
 
@@ -191,9 +219,14 @@ def adapt_cogvideox_state_dict(
 ) -> dict[str, torch.Tensor]:
     """Fit CogVideoX-2B transformer weights to TA-DiT (reference 1.6): same-named tensors whose
     shapes differ are zero-padded or truncated per axis (patch conv in-channels 16 -> 32, extra
-    channels zero; trajectory projection 4096 -> width by truncating columns)."""
+    channels zero; trajectory projection 4096 -> width by truncating columns). The optional
+    trajectory input of the timestep embedding (``dit_trajectory_adaln``), which CogVideoX lacks,
+    starts at zero."""
     fitted = {}
     for name, value in target.items():
+        if name == TRAJECTORY_EMBEDDING_WEIGHT and name not in source:
+            fitted[name] = torch.zeros_like(value)
+            continue
         if name not in source:
             raise KeyError(f"CogVideoX checkpoint lacks tensor {name!r}")
         weights = source[name]

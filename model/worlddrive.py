@@ -16,6 +16,7 @@ planner's frozen copy (equal to the world model's at inheritance).
 
 from __future__ import annotations
 
+import dataclasses
 import operator
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -38,6 +39,7 @@ from model.vae import CogVideoXVAE, build_cogvideox_vae, load_pretrained_vae
 from model.vocabulary import TrajectoryVocabulary
 from model.world_model import (
     TrajectoryAwareDiT,
+    add_trajectory_embedding,
     load_pretrained_scheduler_config,
     load_pretrained_transformer,
 )
@@ -241,6 +243,14 @@ class WorldDrive(nn.Module):
         self.vocabulary = vocabulary
         self.planner.anchors.copy_(vocabulary.tensor().to(self.planner.anchors.device))
         self.planner.clear_query_cache()
+
+    def enable_trajectory_adaln(self) -> None:
+        """Add the TA-DiT's adaLN trajectory path (``dit_trajectory_adaln``) to this model, zero-initialised
+        (the model computes the same function until trained), and record it in the config."""
+        if self.config.dit_trajectory_adaln:
+            return
+        add_trajectory_embedding(self.world_model.transformer, self.config.trajectory_dim)
+        self.config = dataclasses.replace(self.config, dit_trajectory_adaln=True)
 
     # ----------------------------------------------------------------------------- properties
     @property

@@ -199,6 +199,12 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
         parser.add_argument("--crop", type=_crop, default=(32, 64), help="random crop HxW (default 32x64)")
     elif phase == "world-model":
         parser.add_argument("--counterfactual-fraction", type=float, default=0.5)
+        parser.add_argument(
+            "--trajectory-adaln",
+            action="store_true",
+            help="add the TA-DiT's adaLN trajectory path (mean trajectory token into the timestep "
+            "embedding, zero-initialised) if the init checkpoint lacks it",
+        )
     elif phase == "planner":
         parser.add_argument("--representation", choices=("inherited", "scratch"), default="inherited")
     elif phase == "rewarder":

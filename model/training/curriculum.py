@@ -56,6 +56,7 @@ class PhaseOptions:
     kl_weight: float = 1e-3
     crop: tuple[int, int] | None = None
     counterfactual_fraction: float = 0.5
+    trajectory_adaln: bool = False  # add the TA-DiT's adaLN trajectory path before training
     representation: str = "inherited"
     align_weight: float = 1.0
     stop_after: int | None = None  # save and stop at this step (continue with a rerun)
@@ -172,6 +173,8 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
     from model.training.world_model_phase import WorldModelObjective
 
     model, frames, latents = _load_with_latents(options, context)
+    if options.trajectory_adaln:
+        model.enable_trajectory_adaln()
     objective = WorldModelObjective(model, latents, frames, options.counterfactual_fraction, options.seed)
     summary = _train(objective, options, context, "world-model")
     # The planner starts from the trained encoders (its inherited copies; refreshed by the planner phase too).

@@ -1,5 +1,7 @@
 """Loading CogVideoX weights from a local diffusers-layout directory (a small one written here)."""
 
+import dataclasses
+
 import pytest
 import torch
 from diffusers import AutoencoderKLCogVideoX, CogVideoXDDIMScheduler, CogVideoXTransformer3DModel
@@ -73,3 +75,13 @@ def test_missing_directories_and_tensors_are_named(tmp_path):
     del source["norm_final.weight"]
     with pytest.raises(KeyError, match="norm_final.weight"):
         adapt_cogvideox_state_dict(source, target)
+
+
+def test_trajectory_adaln_starts_at_zero_when_cogvideox_lacks_it(cogvideox_dir):
+    root, source = cogvideox_dir
+    config = dataclasses.replace(cpu_config(), dit_trajectory_adaln=True)
+    transformer = load_pretrained_transformer(root, config)
+    assert torch.all(transformer.time_embedding.cond_proj.weight == 0)
+    torch.testing.assert_close(
+        transformer.time_embedding.linear_1.weight, source.time_embedding.linear_1.weight
+    )
