@@ -206,7 +206,15 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
             "embedding, zero-initialised) if the init checkpoint lacks it",
         )
     elif phase == "planner":
-        parser.add_argument("--representation", choices=("inherited", "scratch"), default="inherited")
+        parser.add_argument(
+            "--representation", choices=("inherited", "finetune", "scratch"), default="inherited"
+        )
+        parser.add_argument(
+            "--reinit",
+            dest="reinit_planner",
+            action="store_true",
+            help="draw fresh planner weights from --seed first (when --init already holds a trained planner)",
+        )
     elif phase == "rewarder":
         parser.add_argument(
             "--align-weight", type=float, default=1.0, help="L_align weight (0: trajectory only)"

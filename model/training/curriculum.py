@@ -38,6 +38,7 @@ class PhaseOptions:
     future_samples: int | None = None  # rows with future latents (world model); None: all
     rewarder_samples: int | None = None  # rows the rewarder's candidates are prepared for; None: all
     candidates_dir: str | None = None  # where the rewarder's candidates live; None: run_dir/candidates
+    reinit_planner: bool = False  # draw fresh planner weights from ``seed`` before the planner phase
     reinit_rewarder: bool = False  # draw fresh rewarder weights from ``seed`` (a second training seed)
     vocabulary_samples: int = 4096
     anchors_cache_dir: str = "var/cache"  # shared with `worlddrive eval baselines`
@@ -189,7 +190,7 @@ def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
     from model.training.planner_phase import PlannerObjective, prepare_planner
 
     model, frames, latents = _load_with_latents(options, context)
-    prepare_planner(model, options.representation, options.seed)
+    prepare_planner(model, options.representation, options.seed, options.reinit_planner)
     objective = PlannerObjective(model, latents, frames, options.representation)
     summary = _train(objective, options, context, "planner")
     return _finish(options, context, model, "planner", summary)

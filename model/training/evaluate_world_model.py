@@ -17,6 +17,11 @@ similarity of the generated latents and the geometric distance between the traje
 xy distance over the 8 poses). A model that uses the trajectory shows similarity falling with
 distance: we report Pearson and Spearman correlations, binned means and a PNG scatter plot.
 
+Trajectory swap (cheap, no sampling): on the counterfactual's true future latents, noised at fixed
+diffusion steps with the same noise, the TA-DiT's x0 error (future frames) given the
+counterfactual's own trajectory tokens vs the expert's. A model that ignores the trajectory has a
+ratio of 1; the latent MSE between the two true futures bounds how far apart they can be.
+
 FID / FVD (``fid_fvd=True``, ``--no-fid-fvd`` skips them; ``model.evaluation.generative_metrics``):
 FID over all generated vs true future frames (samples x 9 of each), FVD over the 9-frame clips
 (samples of each), for the expert, the counterfactual (against its own true future) and the VAE
@@ -40,6 +45,7 @@ from model.worlddrive import WorldDrive
 SSIM_C1 = (0.01 * 255) ** 2
 SSIM_C2 = (0.03 * 255) ** 2
 DISTANCE_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 40.0, 1e9)
+SWAP_TIMESTEPS = (999, 700, 500, 300, 100)
 
 
 def psnr(generated: np.ndarray, reference: np.ndarray) -> float:
@@ -113,6 +119,7 @@ def evaluate_world_model(
     truth = {"expert": [], "counterfactual": []}
     reconstructed = []
     pairs_cos, pairs_dist = [], []
+    swap_errors: list[dict[str, np.ndarray]] = []
     for start in range(0, len(samples), batch_size):
         chunk = samples[start : start + batch_size]
         frames = torch.stack(
@@ -142,6 +149,11 @@ def evaluate_world_model(
             .permute(0, 1, 3, 4, 2)
             .cpu()
             .numpy()
+        )
+        swap_errors.append(
+            trajectory_swap_errors(
+                model, frames, truth["counterfactual"][-1], truth["expert"][-1], cf, expert, seeds
+            )
         )
         # Motion sensitivity: the same noise, several trajectories per sample.
         for row, sample in enumerate(chunk):
@@ -201,6 +213,7 @@ def evaluate_world_model(
                     "mean_cosine": float(cos[mask].mean()),
                 }
             )
+    report["trajectory_swap"] = _swap_report(swap_errors)
     report["motion_sensitivity"] = {
         "pairs": len(cos),
         "trajectories_per_sample": trajectories,
@@ -212,6 +225,67 @@ def evaluate_world_model(
     if plot_path is not None and len(cos):
         report["motion_sensitivity"]["plot"] = str(_plot(dist, cos, Path(plot_path)))
     return report
+
+
+def trajectory_swap_errors(
+    model: WorldDrive,
+    frames: torch.Tensor,
+    cf_video: np.ndarray,
+    expert_video: np.ndarray,
+    cf_plans: np.ndarray,
+    expert_plans: np.ndarray,
+    seeds: list[int],
+) -> dict[str, np.ndarray]:
+    """Per row: x0 MSE of the counterfactual future at each of ``SWAP_TIMESTEPS`` with its own
+    tokens (``own``) and with the expert's (``swapped``), and the latent MSE between the two true
+    futures (``between``). Videos (B, 9, H, W, 3) uint8; the noise of row i comes from ``seeds[i]``."""
+    from model.presets import HISTORY_LATENT_FRAMES
+    from model.training.common import frames_to_tensor
+    from model.world_model import make_scheduler
+
+    dit = model.world_model
+    scheduler = make_scheduler(dit.scheduler_config, "ddim")
+    with torch.inference_mode():
+        history = model.vae.encode_history(frames.to(model.device))
+        condition = dit.condition(model.encode_history(frames.to(model.device)))
+        cf_future = model.vae.encode_video(frames_to_tensor(cf_video).to(model.device))
+        expert_future = model.vae.encode_video(frames_to_tensor(expert_video).to(model.device))
+        target = torch.cat([history, cf_future], dim=1).float()
+        tokens = {
+            name: model.trajectory_tokens(torch.from_numpy(plans).float().to(model.device))
+            for name, plans in (("own", cf_plans), ("swapped", expert_plans))
+        }
+        generators = [torch.Generator().manual_seed(int(seed)) for seed in seeds]
+        errors = {"own": [], "swapped": []}
+        for t in SWAP_TIMESTEPS:
+            noise = torch.stack([torch.randn(target.shape[1:], generator=g) for g in generators])
+            timesteps = torch.full((len(target),), t, device=model.device)
+            noisy = scheduler.add_noise(target, noise.to(model.device), timesteps)
+            for name, row_tokens in tokens.items():
+                velocity = dit(noisy, condition, row_tokens, timesteps).float()
+                error = (scheduler.get_velocity(velocity, noisy, timesteps) - target)[
+                    :, HISTORY_LATENT_FRAMES:
+                ]
+                errors[name].append(error.pow(2).flatten(1).mean(1).cpu().numpy())
+    between = (cf_future - expert_future).float().pow(2).flatten(1).mean(1).cpu().numpy()
+    return {name: np.stack(values, axis=1) for name, values in errors.items()} | {"between": between}
+
+
+def _swap_report(chunks: list[dict[str, np.ndarray]]) -> dict:
+    own = np.concatenate([c["own"] for c in chunks])
+    swapped = np.concatenate([c["swapped"] for c in chunks])
+    between = np.concatenate([c["between"] for c in chunks])
+    rows = [
+        {
+            "timestep": t,
+            "own_mse": float(own[:, i].mean()),
+            "swapped_mse": float(swapped[:, i].mean()),
+            "ratio": float(swapped[:, i].mean() / own[:, i].mean()),
+            "rows_own_better": float((own[:, i] < swapped[:, i]).mean()),
+        }
+        for i, t in enumerate(SWAP_TIMESTEPS)
+    ]
+    return {"samples": len(between), "true_futures_mse": float(between.mean()), "timesteps": rows}
 
 
 def fid_fvd_report(comparisons: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
@@ -292,6 +366,16 @@ def format_report(report: dict) -> str:
         row = report[key]
         frames = " ".join(f"{value:.1f}" for value in row["psnr"])
         lines.append(f"{key:<40}{row['mean_psnr']:>9.2f}{row['mean_ssim']:>7.3f}   {frames}")
+    swap = report["trajectory_swap"]
+    lines.append(
+        f"trajectory swap ({swap['samples']} counterfactual futures; latent MSE between the true "
+        f"counterfactual and expert futures {swap['true_futures_mse']:.4f}): x0 MSE own / expert tokens"
+    )
+    for row in swap["timesteps"]:
+        lines.append(
+            f"  t = {row['timestep']:>3}: {row['own_mse']:.4f} / {row['swapped_mse']:.4f} "
+            f"(ratio {row['ratio']:.3f}, own better in {100 * row['rows_own_better']:.0f}% of rows)"
+        )
     motion = report["motion_sensitivity"]
     pearson, spearman = (
         "n/a" if motion[key] is None else f"{motion[key]:.3f}" for key in ("pearson", "spearman")

@@ -3,9 +3,16 @@
 ``representation``:
 - ``inherited`` (the paper): the planner's trajectory encoder and DiT projections are copied from
   the trained world model (``planner.inherit``) and frozen with the adapter, as in the authors' code;
+- ``finetune`` (not in the paper): inherited as above, but the planner's copies of the trajectory
+  encoder and DiT projections train with the planner; the shared adapter stays frozen (the world
+  model reads it);
 - ``scratch``: the adapter and those inherited parts are re-initialised at random and trained with
   the planner. With a VAE-phase checkpoint as ``--init`` this is the 'VAE pretrain only' row of
   the representation ablation; with an untrained VAE, the 'random init' row.
+
+``reinit`` first draws the rest of the planner (projector, ego encoder, decoder, heads) afresh from
+``seed``: a planner trained from a checkpoint that already holds one (a fine-tuned world model's)
+then starts from the same place as one trained after the world-model phase.
 
 Targets per row: the expert trajectory (soft imitation over anchors, offset on the nearest) and the
 cached PDM sub-scores (NC, DAC, EP, TTC, comfort) of every anchor.
@@ -18,7 +25,7 @@ import torch
 from torch import nn
 
 from model.adapter import VisualAdapter
-from model.planner import planner_loss
+from model.planner import MultiModalPlanner, planner_loss
 from model.training.common import freeze
 from model.training.frame_cache import FrameCache
 from model.training.latent_cache import LatentCache
@@ -26,15 +33,20 @@ from model.training.trainer import Objective
 from model.trajectory_encoder import TrajectoryEncoder
 from model.worlddrive import WorldDrive
 
-REPRESENTATIONS = ("inherited", "scratch")
+REPRESENTATIONS = ("inherited", "finetune", "scratch")
 
 
-def prepare_planner(model: WorldDrive, representation: str, seed: int = 0) -> None:
-    """Set up the planner's inherited parts for ``representation`` (in place)."""
+def prepare_planner(model: WorldDrive, representation: str, seed: int = 0, reinit: bool = False) -> None:
+    """Set up the planner for ``representation`` (in place), after fresh weights if ``reinit``."""
     if representation not in REPRESENTATIONS:
         raise ValueError(f"representation must be one of {list(REPRESENTATIONS)}, got {representation!r}")
+    if reinit:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            fresh = MultiModalPlanner(model.config, model.planner.anchors.detach().clone())
+        model.planner.load_state_dict(fresh.state_dict())
     planner = model.planner
-    if representation == "inherited":
+    if representation in ("inherited", "finetune"):
         planner.inherit(
             model.trajectory_encoder, model.world_model.patch_proj, model.world_model.condition_proj
         )
@@ -65,6 +77,10 @@ class PlannerObjective(Objective):
         self.frozen: list[nn.Module] = []
         if representation == "inherited":
             self.frozen = [self.adapter, *self.planner.frozen_modules()]
+        elif representation == "finetune":
+            self.frozen = [self.adapter]
+            for module in self.planner.frozen_modules():
+                module.requires_grad_(True)
         else:
             self.adapter.requires_grad_(True)
         for module in self.frozen:

@@ -71,3 +71,37 @@ def test_interrupted_run_resumes_to_the_same_weights(workspace, tmp_path):
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
     with (tmp_path / "run_resumed" / "metrics.csv").open() as handle:
         assert [int(r["step"]) for r in csv.DictReader(handle)] == [1, 2, 3, 4]
+
+
+def test_finetune_trains_the_inherited_copies_and_reinit_starts_a_fresh_planner(workspace, tmp_path):
+    from model.planner import MultiModalPlanner
+    from model.training.planner_phase import prepare_planner
+
+    init = WorldDrive.from_pretrained(workspace.checkpoints["planner"])  # holds a trained planner
+    model = WorldDrive.from_pretrained(workspace.checkpoints["planner"])
+    prepare_planner(model, "finetune", seed=5, reinit=True)
+    torch.manual_seed(5)
+    fresh = MultiModalPlanner(init.config, init.planner.anchors.clone())
+    # A fresh draw of seed 5 with the world model's encoders copied in.
+    assert _equal(_state(model.planner.decoder), _state(fresh.decoder))
+    assert not _equal(_state(model.planner.decoder), _state(init.planner.decoder))
+    assert _equal(_state(model.planner.trajectory_encoder), _state(init.trajectory_encoder))
+    options = replace(
+        workspace.options,
+        init=str(workspace.checkpoints["planner"]),
+        out=str(tmp_path / "out"),
+        run_dir=str(tmp_path / "run"),
+        steps=2,
+        batch_size=3,
+        lr=1e-2,
+        representation="finetune",
+        reinit_planner=True,
+        seed=5,
+    )
+    run_phase("planner", options)
+    tuned = WorldDrive.from_pretrained(tmp_path / "out")
+    # finetune: the inherited copies moved; the shared adapter and the world model's originals did not.
+    assert not _equal(_state(tuned.planner.trajectory_encoder), _state(init.trajectory_encoder))
+    assert not _equal(_state(tuned.planner.wm_proj), _state(init.world_model.patch_proj))
+    assert _equal(_state(tuned.adapter), _state(init.adapter))
+    assert _equal(_state(tuned.trajectory_encoder), _state(init.trajectory_encoder))

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from model.data.generate import iter_split
 from model.training.distributed import DistributedContext
 from model.training.evaluate_plan import evaluate_model, gap_closed
-from model.training.evaluate_world_model import evaluate_world_model, psnr, ssim
+from model.training.evaluate_world_model import (
+    SWAP_TIMESTEPS,
+    evaluate_world_model,
+    format_report,
+    psnr,
+    ssim,
+)
 from model.training.rewarder_phase import NUM_CANDIDATES, choose_candidates
 from model.training.trainer import batch_indices
 from model.worlddrive import WorldDrive
@@ -82,6 +89,20 @@ def test_world_model_evaluation_report(workspace, tmp_path):
     assert report["motion_sensitivity"]["pairs"] == 3
     assert (tmp_path / "m.png").stat().st_size > 1000
     assert report["fid_fvd"] == "skipped (--no-fid-fvd)"
+    swap = report["trajectory_swap"]
+    assert [row["timestep"] for row in swap["timesteps"]] == list(SWAP_TIMESTEPS)
+    assert swap["true_futures_mse"] > 0
+    assert all(row["own_mse"] > 0 and row["ratio"] != 1.0 for row in swap["timesteps"])
+    assert "trajectory swap" in format_report(report)
+
+
+def test_trajectory_swap_ratio_is_one_when_the_dit_cannot_see_the_trajectory(workspace):
+    model = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])
+    with torch.no_grad():  # every token becomes the projection's bias: the trajectory is invisible
+        model.world_model.condition_proj.weight.zero_()
+    report = evaluate_world_model(model, "test", 2, steps=1, trajectories=2, plot_path=None, fid_fvd=False)
+    for row in report["trajectory_swap"]["timesteps"]:
+        assert row["ratio"] == pytest.approx(1.0, abs=1e-6)
 
 
 def test_cli_registers_train_and_eval_commands(capsys):
