@@ -66,7 +66,7 @@ def register(cli) -> None:
         everything.add_argument(f"--{phase}-steps", dest=f"{flag}_steps", type=_positive, default=steps)
         everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
     for phase in ("vae", "world-model", "planner", "rewarder"):
-        _add_phase_knobs(everything, phase)
+        _add_phase_knobs(everything, phase, curriculum=True)
     everything.add_argument(
         "--planner-warmup-steps", type=int, default=50, help="planner LR warm-up (default 50)"
     )
@@ -193,7 +193,9 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", dest="progress", action="store_false")
 
 
-def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
+def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str, curriculum: bool = False) -> None:
+    """A phase's own flags; ``curriculum`` (``train all``) leaves out --reinit, whose phases start fresh
+    there anyway."""
     if phase == "vae":
         parser.add_argument("--kl-weight", type=float, default=1e-3)
         parser.add_argument("--crop", type=_crop, default=(32, 64), help="random crop HxW (default 32x64)")
@@ -209,6 +211,8 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
         parser.add_argument(
             "--representation", choices=("inherited", "finetune", "scratch"), default="inherited"
         )
+        if curriculum:
+            return
         parser.add_argument(
             "--reinit",
             dest="reinit_planner",
@@ -224,6 +228,8 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str) -> None:
             default=None,
             help="prepared candidates to reuse (same frozen planner); default RUN_DIR/candidates",
         )
+        if curriculum:
+            return
         parser.add_argument(
             "--reinit",
             dest="reinit_rewarder",
