@@ -86,9 +86,8 @@ class WorldDriveConfig:
     max_plan_batch: int = 8
     # TA-DiT: also add the mean trajectory token to the timestep embedding (diffusers'
     # ``TimestepEmbedding(cond_proj_dim=...)``), so the trajectory modulates every block's adaLN as
-    # well as joining attention. Not in the paper (its trajectory enters as tokens only); off in
-    # both presets unless a checkpoint's config turns it on (``worlddrive train world-model
-    # --trajectory-adaln``).
+    # well as joining attention. Not in the paper (its trajectory enters as tokens only): off for
+    # ``paper``, on for ``cpu``; a checkpoint's config.json decides (older ones lack the key: off).
     dit_trajectory_adaln: bool = False
     scheduler: dict[str, Any] = field(default_factory=lambda: dict(COGVIDEOX_SCHEDULER))
 
@@ -211,6 +210,7 @@ def cpu_config() -> WorldDriveConfig:
         trajectory_decoder=DecoderConfig(layers=1, heads=4, ffn=256, dropout=0.0),
         default_simulation_steps=10,
         max_plan_batch=8,
+        dit_trajectory_adaln=True,
     )
 
 

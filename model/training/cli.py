@@ -15,13 +15,13 @@ from model.evaluation.cli import add_scoring_arguments
 DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
-# (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules (README, Training;
-# its VAE ran as 300 + 900 + 1500 steps with warm restarts, here one 2700-step schedule). Also the
-# defaults of ``model.training.curriculum.CurriculumPlan``.
+# (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules in one run each
+# (README, Training: its VAE ran as 300 + 900 + 1500 steps with warm restarts, its world model as
+# 3000 + 1500 + 3000 + 4500). Also the defaults of ``model.training.curriculum.CurriculumPlan``.
 PHASE_DEFAULTS = {
     "vae": (2700, 2, 1e-3),
-    "world-model": (3000, 16, 1e-3),
-    "planner": (1200, 16, 1e-3),
+    "world-model": (12000, 16, 1e-3),
+    "planner": (4500, 16, 1e-3),
     "rewarder": (1200, 16, 1e-3),
 }
 PHASE_HELP = {
@@ -70,8 +70,8 @@ def register(cli) -> None:
     everything.add_argument(
         "--planner-warmup-steps", type=int, default=50, help="planner LR warm-up (default 50)"
     )
-    # The shipped CPU run: futures and rewarder candidates for the first 800 of the 3000 rows.
-    everything.set_defaults(future_samples=800, rewarder_samples=800)
+    # The shipped CPU run: futures of all rows, rewarder candidates for the first 1500.
+    everything.set_defaults(rewarder_samples=1500)
 
     plan = cli.add_command(
         "plan",
