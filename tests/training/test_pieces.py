@@ -98,8 +98,11 @@ def test_world_model_evaluation_report(workspace, tmp_path):
 
 def test_trajectory_swap_ratio_is_one_when_the_dit_cannot_see_the_trajectory(workspace):
     model = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])
-    with torch.no_grad():  # every token becomes the projection's bias: the trajectory is invisible
+    adaln = model.world_model.transformer.time_embedding.cond_proj
+    assert adaln is not None  # the cpu preset's adaLN trajectory path
+    with torch.no_grad():  # tokens become the projection's bias, the adaLN path adds 0: trajectory unseen
         model.world_model.condition_proj.weight.zero_()
+        adaln.weight.zero_()
     report = evaluate_world_model(model, "test", 2, steps=1, trajectories=2, plot_path=None, fid_fvd=False)
     for row in report["trajectory_swap"]["timesteps"]:
         assert row["ratio"] == pytest.approx(1.0, abs=1e-6)
