@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from model.evaluation import generative_metrics
+from model.training.common import frames_to_tensor
 from model.training.frame_cache import counterfactual_anchor
 from model.worlddrive import WorldDrive
 
@@ -139,8 +140,8 @@ def evaluate_world_model(
             views = [s.future_frames(height, width, p) for s, p in zip(chunk, plans, strict=True)]
             truth[name].append(np.stack(views))
         with torch.inference_mode():
-            true_expert = torch.from_numpy(truth["expert"][-1]).permute(0, 1, 4, 2, 3).float() * (2 / 255) - 1
-            round_trip = model.vae.decode(model.vae.encode_video(true_expert.to(model.device)))
+            expert_latents = model.vae.encode_video(frames_to_tensor(truth["expert"][-1]).to(model.device))
+            round_trip = model.vae.decode(expert_latents)
         reconstructed.append(
             ((round_trip + 1) * 127.5)
             .round()
@@ -152,7 +153,7 @@ def evaluate_world_model(
         )
         swap_errors.append(
             trajectory_swap_errors(
-                model, frames, truth["counterfactual"][-1], truth["expert"][-1], cf, expert, seeds
+                model, frames, truth["counterfactual"][-1], expert_latents, cf, expert, seeds
             )
         )
         # Motion sensitivity: the same noise, several trajectories per sample.
@@ -231,16 +232,16 @@ def trajectory_swap_errors(
     model: WorldDrive,
     frames: torch.Tensor,
     cf_video: np.ndarray,
-    expert_video: np.ndarray,
+    expert_future: torch.Tensor,
     cf_plans: np.ndarray,
     expert_plans: np.ndarray,
     seeds: list[int],
 ) -> dict[str, np.ndarray]:
     """Per row: x0 MSE of the counterfactual future at each of ``SWAP_TIMESTEPS`` with its own
     tokens (``own``) and with the expert's (``swapped``), and the latent MSE between the two true
-    futures (``between``). Videos (B, 9, H, W, 3) uint8; the noise of row i comes from ``seeds[i]``."""
+    futures (``between``). ``cf_video`` (B, 9, H, W, 3) uint8; ``expert_future`` the VAE latents of
+    the expert's true future (B, 3, 16, h, w); the noise of row i comes from ``seeds[i]``."""
     from model.presets import HISTORY_LATENT_FRAMES
-    from model.training.common import frames_to_tensor
     from model.world_model import make_scheduler
 
     dit = model.world_model
@@ -249,7 +250,6 @@ def trajectory_swap_errors(
         history = model.vae.encode_history(frames.to(model.device))
         condition = dit.condition(model.encode_history(frames.to(model.device)))
         cf_future = model.vae.encode_video(frames_to_tensor(cf_video).to(model.device))
-        expert_future = model.vae.encode_video(frames_to_tensor(expert_video).to(model.device))
         target = torch.cat([history, cf_future], dim=1).float()
         tokens = {
             name: model.trajectory_tokens(torch.from_numpy(plans).float().to(model.device))
