@@ -30,6 +30,7 @@ run: install
 
 test: install browser
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest
 
 # Headless Chromium for tests/web/test_browser.py: Debian's chromium + chromium-driver, installed when
@@ -46,6 +47,7 @@ browser:
 
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 format: install
 	$(BIN)/ruff format .
