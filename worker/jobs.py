@@ -141,6 +141,7 @@ class Job:
     video_bytes: int | None = None
     reclaims: int = 0
     worker_id: str | None = None  # the worker holding (or last holding) the lease
+    request_id: str | None = None  # the X-Request-ID of the POST /simulate that created the job
 
 
 @dataclass(frozen=True)
@@ -151,3 +152,4 @@ class Lease:
     token: str
     spec: JobSpec
     attempt: int
+    request_id: str | None = None  # the creating request's ID, for the worker's log lines

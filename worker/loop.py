@@ -257,7 +257,8 @@ class SimulationWorker:
             log.info("shutting down: released %d jobs", len(report.released))
             return
         except Exception as error:  # a runner error: retry each job alone, up to the attempts cap
-            log.exception("batch of %d failed", len(rows))
+            requests = ", ".join(lease.request_id or "-" for lease in rows)
+            log.exception("batch of %d failed (requests %s)", len(rows), requests)
             message = f"{type(error).__name__}: {error}"
             for lease in batch.leases():
                 with contextlib.suppress(QueueUnavailableError):
@@ -294,7 +295,9 @@ class SimulationWorker:
                 continue
             data = encode_mp4(video, spec.fps)
             if self.queue.complete(lease, data):
-                log.info("job %s succeeded (attempt %d)", lease.job_id, lease.attempt)
+                log.info(
+                    "job %s succeeded (attempt %d, request %s)", lease.job_id, lease.attempt, lease.request_id
+                )
                 batch.drop(lease.job_id, "succeeded")
             else:
                 batch.drop(lease.job_id, "lost")

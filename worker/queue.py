@@ -78,9 +78,11 @@ class JobQueue(abc.ABC):
         payload: SimulationInput,
         idempotency_key: str | None = None,
         fingerprint: str = "",
+        request_id: str | None = None,
     ) -> tuple[Job, bool]:
         """Enqueue a job; returns ``(job, created)``. A known key with an equal fingerprint returns the
-        existing job with ``created=False``; with a different fingerprint raises IdempotencyConflictError."""
+        existing job with ``created=False``; with a different fingerprint raises IdempotencyConflictError.
+        ``request_id`` (the creating request's X-Request-ID) is stored with the job."""
 
     @abc.abstractmethod
     def get(self, job_id: str) -> Job | None:

@@ -130,8 +130,9 @@ redis.call('HINCRBY', key, 'attempts', 1)
 redis.call('HSET', key, 'lease_token', ARGV[3], 'worker_id', ARGV[4], 'lease_expires_at', ARGV[6],
   'progress_step', 0)
 redis.call('HSETNX', key, 'started_at', ARGV[5])
-local s = redis.call('HMGET', key, 'preset', 'height', 'width', 'steps', 'seed', 'fps', 'attempts')
-return {'claimed', s[1], s[2], s[3], s[4], s[5], s[6], s[7]}
+local s = redis.call('HMGET', key, 'preset', 'height', 'width', 'steps', 'seed', 'fps', 'attempts',
+  'request_id')
+return {'claimed', s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8]}
 """
 )
 
@@ -326,6 +327,7 @@ class RedisJobQueue(JobQueue):
             cancel_requested=get("cancel_requested") == b"1",
             video_bytes=int(get("video_bytes")) if get("video_bytes") else None,
             worker_id=_text(get("worker_id")),
+            request_id=_text(get("request_id")),
         )
         if status is JobStatus.QUEUED:
             job.queue_position = self.redis.zrank(self._key("queued", spec.preset), job_id)
@@ -340,6 +342,7 @@ class RedisJobQueue(JobQueue):
         payload: SimulationInput,
         idempotency_key: str | None = None,
         fingerprint: str = "",
+        request_id: str | None = None,
     ) -> tuple[Job, bool]:
         job_id = new_job_id()
         fields = {
@@ -360,6 +363,8 @@ class RedisJobQueue(JobQueue):
             "cancel_requested": 0,
             "payload": payload.to_bytes(),
         }
+        if request_id is not None:
+            fields["request_id"] = request_id
         flat: list[Any] = [item for pair in fields.items() for item in pair]
         idem_key = self._key("idem", idempotency_key) if idempotency_key is not None else ""
         outcome, existing_id = self._submit(
@@ -447,9 +452,9 @@ class RedisJobQueue(JobQueue):
         )
         if reply[0] != b"claimed":
             return None
-        preset, height, width, steps, seed, fps, attempts = reply[1:]
+        preset, height, width, steps, seed, fps, attempts, request_id = reply[1:]
         spec = JobSpec(preset.decode(), int(height), int(width), int(steps), int(seed), float(fps))
-        return Lease(job_id, token, spec, int(attempts))
+        return Lease(job_id, token, spec, int(attempts), _text(request_id))
 
     def _oldest_waiting_stream(self, streams: list[str]) -> str | None:
         """The stream whose next undelivered entry is the oldest, so batches are served FIFO."""

@@ -56,16 +56,20 @@ CREATE TABLE IF NOT EXISTS jobs (
     worker_id TEXT,
     error_code TEXT,
     error_message TEXT,
-    video_bytes INTEGER
+    video_bytes INTEGER,
+    request_id TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_claim ON jobs (preset, status, seq);
 CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (status, expires_at);
 """
 
+# Columns added after the first release, with their types: _migrate adds them to older job tables.
+ADDED_COLUMNS = {"request_id": "TEXT"}
+
 _COLUMNS = (
     "id, status, preset, height, width, steps, seed, fps, created_at, started_at, finished_at, expires_at, "
     "progress_step, progress_total, attempts, reclaims, cancel_requested, error_code, error_message, "
-    "video_bytes, worker_id, seq"
+    "video_bytes, worker_id, request_id, seq"
 )
 _CLAIMABLE = "(status = 'queued' OR (status = 'running' AND lease_expires_at < :now))"
 
@@ -88,8 +92,17 @@ class SQLiteJobQueue(JobQueue):
         self._lock = threading.Lock()
         try:
             self._connection().executescript(SCHEMA)
+            self._migrate()
         except sqlite3.Error as error:
             raise QueueUnavailableError(f"cannot create the job table in {self.db_path}: {error}") from error
+
+    def _migrate(self) -> None:
+        """Add the columns that later versions introduced to a job table created by an earlier one."""
+        connection = self._connection()
+        present = {row["name"] for row in connection.execute("PRAGMA table_info(jobs)")}
+        for column, kind in ADDED_COLUMNS.items():
+            if column not in present:
+                connection.execute(f"ALTER TABLE jobs ADD COLUMN {column} {kind}")
 
     # --- connections ----------------------------------------------------------------------------
 
@@ -155,6 +168,7 @@ class SQLiteJobQueue(JobQueue):
             cancel_requested=bool(row["cancel_requested"]),
             video_bytes=row["video_bytes"],
             worker_id=row["worker_id"],
+            request_id=row["request_id"],
         )
         if status is JobStatus.QUEUED:
             ahead = self._read(
@@ -172,6 +186,7 @@ class SQLiteJobQueue(JobQueue):
         payload: SimulationInput,
         idempotency_key: str | None = None,
         fingerprint: str = "",
+        request_id: str | None = None,
     ) -> tuple[Job, bool]:
         now = time.time()
         job_id = new_job_id()
@@ -195,8 +210,8 @@ class SQLiteJobQueue(JobQueue):
             if idempotency_key is None or existing is None:
                 connection.execute(
                     "INSERT INTO jobs (id, status, preset, height, width, steps, seed, fps, payload, "
-                    "idempotency_key, fingerprint, created_at, progress_total) "
-                    "VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    "idempotency_key, fingerprint, created_at, progress_total, request_id) "
+                    "VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (
                         job_id,
                         spec.preset,
@@ -210,6 +225,7 @@ class SQLiteJobQueue(JobQueue):
                         fingerprint,
                         now,
                         spec.steps,
+                        request_id,
                     ),
                 )
                 created = True
@@ -302,7 +318,7 @@ class SQLiteJobQueue(JobQueue):
                         row["id"],
                     ),
                 )
-                leases.append(Lease(row["id"], token, _spec(row), row["attempts"] + 1))
+                leases.append(Lease(row["id"], token, _spec(row), row["attempts"] + 1, row["request_id"]))
         return leases
 
     def _fail_exhausted(self, connection: sqlite3.Connection, row: sqlite3.Row, now: float) -> None:

@@ -22,6 +22,7 @@ from starlette.concurrency import run_in_threadpool
 
 from model.types import NUM_HISTORY_FRAMES, NUM_POSES, validate_trajectory
 from service.errors import ApiError, error_responses, invalid_input
+from service.request_ids import current_request_id
 from service.simulate.component import SimulationJobs
 from service.simulate.schemas import SimulationJobPublic, SimulationJobsPublic, job_public
 from service.uploads import (
@@ -261,6 +262,7 @@ async def create_simulation(
             SimulationInput(frames=frames, trajectory=body.trajectory),
             idempotency_key,
             body.fingerprint(),
+            current_request_id(),
         )
     except QueueUnavailableError as error:
         raise _unavailable(error) from error

@@ -62,6 +62,7 @@ class SimulationJobPublic(BaseModel):
     attempts: int
     cancel_requested: bool
     input: SimulationInputPublic
+    request_id: str | None = Field(description="the X-Request-ID of the POST /simulate that created the job")
     video: VideoPublic | None = Field(description="set once succeeded, until expired")
     urls: JobUrls
 
@@ -100,6 +101,7 @@ def job_public(job: Job) -> SimulationJobPublic:
         attempts=job.attempts,
         cancel_requested=job.cancel_requested,
         input=SimulationInputPublic(**spec.__dict__),
+        request_id=job.request_id,
         video=video,
         urls=JobUrls(self=base, video=f"{base}/video", cancel=f"{base}/cancel"),
     )

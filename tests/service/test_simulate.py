@@ -92,6 +92,16 @@ def test_create_answers_202_with_location_and_the_job(client: TestClient) -> Non
     np.testing.assert_allclose(stored.trajectory, np.array(TRAJECTORY), atol=1e-6)
 
 
+def test_the_job_keeps_the_creating_requests_id(client: TestClient) -> None:
+    job = submit(client, headers={"X-Request-ID": "trace-sim-1"})
+    assert job["request_id"] == "trace-sim-1"
+    assert client.get(job["urls"]["self"]).json()["request_id"] == "trace-sim-1"
+    (lease,) = client.app.state.simulation.queue.claim("w", "cpu", 1)
+    assert lease.request_id == "trace-sim-1"  # the worker's log lines name it
+    generated = client.post("/simulate", files=frames(), data=body())
+    assert generated.json()["request_id"] == generated.headers["X-Request-ID"]
+
+
 def test_defaults_and_json_variant(client: TestClient) -> None:
     import base64
 

@@ -53,6 +53,16 @@ def test_input_round_trip(queue: JobQueue) -> None:
     np.testing.assert_array_equal(stored.trajectory, expected.trajectory)
 
 
+def test_the_request_id_is_stored_with_the_job_and_its_lease(queue: JobQueue) -> None:
+    job, _ = queue.submit(SPEC, sample_input(16, 24), request_id="req-42")
+    anonymous = submit(queue, seed=1)
+    assert job.request_id == "req-42" and queue.get(job.id).request_id == "req-42"
+    assert queue.get(anonymous).request_id is None
+    first, second = queue.claim("w1", "cpu", 2)
+    assert (first.job_id, first.request_id) == (job.id, "req-42")
+    assert (second.job_id, second.request_id) == (anonymous, None)
+
+
 def test_idempotency_key_returns_the_same_job(queue: JobQueue) -> None:
     payload = sample_input(16, 24)
     job, created = queue.submit(SPEC, payload, idempotency_key="key-1", fingerprint="abc")
@@ -289,6 +299,27 @@ def test_state_survives_reopening(make_queue) -> None:
     assert reopened.get(waiting).status is JobStatus.QUEUED
     assert reopened.get(finished).status is JobStatus.SUCCEEDED
     assert reopened.read_video(finished) == b"done"
+
+
+def test_a_job_table_of_an_earlier_version_is_migrated(tmp_path) -> None:
+    import sqlite3
+
+    from worker.sqlite_queue import ADDED_COLUMNS, SCHEMA, SQLiteJobQueue
+
+    old_schema = SCHEMA.replace(",\n    request_id TEXT", "")
+    assert "request_id" not in old_schema and set(ADDED_COLUMNS) == {"request_id"}
+    with sqlite3.connect(tmp_path / "jobs.db") as connection:
+        connection.executescript(old_schema)
+        connection.execute(
+            "INSERT INTO jobs (id, status, preset, height, width, steps, seed, fps, created_at, "
+            "progress_total) VALUES ('sim_old', 'queued', 'cpu', 16, 24, 4, 0, 2.0, 1.0, 4)"
+        )
+    queue = SQLiteJobQueue(tmp_path / "jobs.db", tmp_path / "videos")
+    old = queue.get("sim_old")
+    assert old is not None and old.status is JobStatus.QUEUED and old.request_id is None
+    job, _ = queue.submit(SPEC, sample_input(16, 24), request_id="req-new")
+    assert queue.get(job.id).request_id == "req-new"
+    queue.close()
 
 
 def test_unreachable_redis_raises_queue_unavailable() -> None:
