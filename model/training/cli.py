@@ -17,11 +17,12 @@ DEFAULT_RUN_ROOT = "runs/curriculum"
 
 # (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules in one run each
 # (README, Training: its VAE ran as 300 + 900 + 1500 steps with warm restarts, its world model as
-# 3000 + 1500 + 3000 + 4500). Also the defaults of ``model.training.curriculum.CurriculumPlan``.
+# 3000 + 1500 + 3000 + 4500, its planner as 4500 + 4500). Also the defaults of
+# ``model.training.curriculum.CurriculumPlan``.
 PHASE_DEFAULTS = {
     "vae": (2700, 2, 1e-3),
     "world-model": (12000, 16, 1e-3),
-    "planner": (4500, 16, 1e-3),
+    "planner": (9000, 16, 1e-3),
     "rewarder": (1200, 16, 1e-3),
 }
 PHASE_HELP = {
