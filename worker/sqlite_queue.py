@@ -101,8 +101,13 @@ class SQLiteJobQueue(JobQueue):
         connection = self._connection()
         present = {row["name"] for row in connection.execute("PRAGMA table_info(jobs)")}
         for column, kind in ADDED_COLUMNS.items():
-            if column not in present:
+            if column in present:
+                continue
+            try:
                 connection.execute(f"ALTER TABLE jobs ADD COLUMN {column} {kind}")
+            except sqlite3.OperationalError as error:  # another process opening the file added it first
+                if "duplicate column" not in str(error):
+                    raise
 
     # --- connections ----------------------------------------------------------------------------
 
