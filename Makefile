@@ -28,9 +28,7 @@ install: $(STAMP)
 run: install
 	$(BIN)/worlddrive serve --host $(HOST) --port $(PORT)
 
-test: install browser
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
+test: lint browser
 	$(BIN)/python -m pytest
 
 # Headless Chromium for tests/web/test_browser.py: Debian's chromium + chromium-driver, installed when
