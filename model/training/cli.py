@@ -208,6 +208,13 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str, curriculum: bo
             help="add the TA-DiT's adaLN trajectory path (mean trajectory token into the timestep "
             "embedding, zero-initialised) if the init checkpoint lacks it",
         )
+        if not curriculum:
+            parser.add_argument(
+                "--keep-planner",
+                action="store_true",
+                help="freeze the adapter and leave the planner and rewarder of --init as they are "
+                "(they read the adapter), so only the trajectory encoder and TA-DiT learn",
+            )
     elif phase == "planner":
         parser.add_argument(
             "--representation", choices=("inherited", "finetune", "scratch"), default="inherited"

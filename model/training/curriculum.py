@@ -58,6 +58,7 @@ class PhaseOptions:
     crop: tuple[int, int] | None = None
     counterfactual_fraction: float = 0.5
     trajectory_adaln: bool = False  # add the TA-DiT's adaLN trajectory path before training
+    keep_planner: bool = False  # world model: adapter frozen, planner and rewarder of ``init`` kept
     representation: str = "inherited"
     align_weight: float = 1.0
     stop_after: int | None = None  # save and stop at this step (continue with a rerun)
@@ -176,12 +177,21 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
     model, frames, latents = _load_with_latents(options, context)
     if options.trajectory_adaln:
         model.enable_trajectory_adaln()
-    objective = WorldModelObjective(model, latents, frames, options.counterfactual_fraction, options.seed)
-    summary = _train(objective, options, context, "world-model")
-    # The planner starts from the trained encoders (its inherited copies; refreshed by the planner phase too).
-    model.planner.inherit(
-        model.trajectory_encoder, model.world_model.patch_proj, model.world_model.condition_proj
+    objective = WorldModelObjective(
+        model,
+        latents,
+        frames,
+        options.counterfactual_fraction,
+        options.seed,
+        train_adapter=not options.keep_planner,
     )
+    summary = _train(objective, options, context, "world-model")
+    if not options.keep_planner:
+        # The planner starts from the trained encoders (its inherited copies; refreshed by the planner
+        # phase too).
+        model.planner.inherit(
+            model.trajectory_encoder, model.world_model.patch_proj, model.world_model.condition_proj
+        )
     return _finish(options, context, model, "world-model", summary)
 
 

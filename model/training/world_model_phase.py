@@ -6,13 +6,16 @@ tokens condition the diffusion of the future latents. Each row is the expert tra
 logged future, or (with probability ``counterfactual_fraction``) the sample's counterfactual
 trajectory with the renderer's true future along it, so the model must follow the trajectory
 rather than memorise the log.
+
+With ``train_adapter=False`` (``worlddrive train world-model --keep-planner``) the adapter stays
+frozen and only the trajectory encoder and the TA-DiT learn: the planner and the rewarder of the
+init checkpoint read the adapter, so they stay valid, and the phase leaves their weights alone.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
 
 from model.training.frame_cache import FrameCache
 from model.training.latent_cache import LatentCache
@@ -31,9 +34,12 @@ class WorldModelObjective(Objective):
         frames: FrameCache,
         counterfactual_fraction: float = 0.5,
         seed: int = 0,
+        train_adapter: bool = True,
     ) -> None:
         super().__init__()
         self.adapter = model.adapter
+        self.train_adapter = train_adapter
+        self.adapter.requires_grad_(train_adapter)
         self.trajectory_encoder = model.trajectory_encoder
         self.world_model = model.world_model
         self.register_buffer("anchors", model.anchors.detach().clone(), persistent=False)
@@ -44,8 +50,9 @@ class WorldModelObjective(Objective):
         self.seed = seed
         self.dataset_size = latents.future_count
 
-    def trainable_modules(self) -> list[nn.Module]:
-        return [self.adapter, self.trajectory_encoder, self.world_model]
+    def on_train_start(self) -> None:
+        if not self.train_adapter:
+            self.adapter.eval()
 
     def make_batch(self, indices: np.ndarray, step: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, step])

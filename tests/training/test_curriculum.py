@@ -105,3 +105,25 @@ def test_finetune_trains_the_inherited_copies_and_reinit_starts_a_fresh_planner(
     assert not _equal(_state(tuned.planner.wm_proj), _state(init.world_model.patch_proj))
     assert _equal(_state(tuned.adapter), _state(init.adapter))
     assert _equal(_state(tuned.trajectory_encoder), _state(init.trajectory_encoder))
+
+
+def test_keep_planner_trains_the_world_model_and_leaves_what_the_planner_reads(workspace, tmp_path):
+    init = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])  # trained planner + rewarder
+    options = replace(
+        workspace.options,
+        init=str(workspace.checkpoints["rewarder"]),
+        out=str(tmp_path / "out"),
+        run_dir=str(tmp_path / "run"),
+        steps=2,
+        batch_size=3,
+        lr=1e-2,
+        keep_planner=True,
+    )
+    run_phase("world-model", options)
+    kept = WorldDrive.from_pretrained(tmp_path / "out")
+    for name in ("trajectory_encoder", "world_model"):
+        assert not _equal(_state(getattr(kept, name)), _state(getattr(init, name))), name
+    # The adapter (read by the planner), the planner with its inherited copies and the rewarder:
+    # bit for bit those of the init checkpoint, so its planning results still hold.
+    for name in ("vae", "adapter", "planner", "rewarder"):
+        assert _equal(_state(getattr(kept, name)), _state(getattr(init, name))), name
