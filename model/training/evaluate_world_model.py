@@ -7,7 +7,10 @@ TRUE future along each trajectory, per future frame:
 
 - PSNR and SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, per RGB channel, averaged);
 - for the counterfactual, also against the EXPERT's true future: a model that follows the
-  trajectory scores clearly higher against its own true future;
+  trajectory scores clearly higher against its own true future. ``counterfactualown_vs_expert``
+  pairs the two per sample (PSNR averaged over the 9 frames): the mean difference with its standard
+  error, the share of samples closer to their own true future, and the PSNR between the two true
+  futures (how far apart the targets are: two near-identical futures cannot be told apart);
 - the VAE round trip of the true expert future (encode -> decode), the ceiling any generation can
   reach through this VAE.
 
@@ -86,6 +89,26 @@ def _per_frame(generated: np.ndarray, reference: np.ndarray) -> dict[str, list[f
     return {
         "psnr": [float(np.mean([psnr(g[f], r[f]) for g, r in pairs])) for f in frames],
         "ssim": [float(np.mean([ssim(g[f], r[f]) for g, r in pairs])) for f in frames],
+    }
+
+
+def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) -> dict[str, float]:
+    """Per-sample PSNR (mean over frames) of counterfactual videos against their own true future minus
+    against the expert's: (B, 9, H, W, 3) each."""
+
+    def per_sample(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.array(
+            [np.mean([psnr(x[f], y[f]) for f in range(len(x))]) for x, y in zip(a, b, strict=True)]
+        )
+
+    difference = per_sample(generated, own) - per_sample(generated, expert)
+    count = len(difference)
+    return {
+        "samples": count,
+        "mean_psnr_difference_db": float(difference.mean()),
+        "stderr_db": float(difference.std(ddof=1) / np.sqrt(count)) if count > 1 else float("nan"),
+        "rows_own_better": float((difference > 0).mean()),
+        "true_futures_psnr_db": float(per_sample(own, expert).mean()),
     }
 
 
@@ -185,6 +208,9 @@ def evaluate_world_model(
         "counterfactual_vs_true_counterfactual": _per_frame(gen["counterfactual"], true["counterfactual"]),
         "counterfactual_vs_true_expert": _per_frame(gen["counterfactual"], true["expert"]),
         "vae_round_trip_expert": _per_frame(round_trip, true["expert"]),
+        "counterfactualown_vs_expert": own_vs_expert(
+            gen["counterfactual"], true["counterfactual"], true["expert"]
+        ),
         "fid_fvd": (
             fid_fvd_report(
                 {
@@ -366,6 +392,12 @@ def format_report(report: dict) -> str:
         row = report[key]
         frames = " ".join(f"{value:.1f}" for value in row["psnr"])
         lines.append(f"{key:<40}{row['mean_psnr']:>9.2f}{row['mean_ssim']:>7.3f}   {frames}")
+    paired = report["counterfactualown_vs_expert"]
+    lines.append(
+        f"counterfactual, own minus expert true future: {paired['mean_psnr_difference_db']:+.3f} dB "
+        f"(standard error {paired['stderr_db']:.3f}, own closer in {100 * paired['rows_own_better']:.0f}% "
+        f"of {paired['samples']} samples; the two true futures: {paired['true_futures_psnr_db']:.2f} dB)"
+    )
     swap = report["trajectory_swap"]
     lines.append(
         f"trajectory swap ({swap['samples']} counterfactual futures; latent MSE between the true "

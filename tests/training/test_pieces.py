@@ -13,6 +13,7 @@ from model.training.evaluate_world_model import (
     SWAP_TIMESTEPS,
     evaluate_world_model,
     format_report,
+    own_vs_expert,
     psnr,
     ssim,
 )
@@ -94,6 +95,24 @@ def test_world_model_evaluation_report(workspace, tmp_path):
     assert swap["true_futures_mse"] > 0
     assert all(row["own_mse"] > 0 and row["ratio"] != 1.0 for row in swap["timesteps"])
     assert "trajectory swap" in format_report(report)
+    paired = report["counterfactualown_vs_expert"]
+    assert paired["samples"] == 1 and np.isfinite(paired["mean_psnr_difference_db"])
+    assert "own minus expert" in format_report(report)
+
+
+def testown_vs_expert_pairs_each_counterfactual_with_both_true_futures():
+    rng = np.random.default_rng(0)
+    own = rng.integers(0, 256, size=(3, 9, 8, 8, 3)).astype(np.uint8)
+    expert = np.clip(own.astype(int) + rng.integers(-60, 61, size=own.shape), 0, 255).astype(np.uint8)
+    near_own = np.clip(own.astype(int) + rng.integers(-5, 6, size=own.shape), 0, 255).astype(np.uint8)
+    follows = own_vs_expert(near_own, own, expert)
+    assert follows["samples"] == 3 and follows["rows_own_better"] == 1.0
+    assert follows["mean_psnr_difference_db"] > 10 and follows["stderr_db"] > 0
+    # Generated near the expert's future instead: the sign flips, the targets' distance does not.
+    ignores = own_vs_expert(near_own, expert, own)
+    assert ignores["rows_own_better"] == 0.0
+    assert ignores["mean_psnr_difference_db"] == pytest.approx(-follows["mean_psnr_difference_db"])
+    assert ignores["true_futures_psnr_db"] == pytest.approx(follows["true_futures_psnr_db"])
 
 
 def test_trajectory_swap_ratio_is_one_when_the_dit_cannot_see_the_trajectory(workspace):
