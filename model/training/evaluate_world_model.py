@@ -7,7 +7,7 @@ TRUE future along each trajectory, per future frame:
 
 - PSNR and SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, per RGB channel, averaged);
 - for the counterfactual, also against the EXPERT's true future: a model that follows the
-  trajectory scores clearly higher against its own true future. ``counterfactualown_vs_expert``
+  trajectory scores clearly higher against its own true future. ``counterfactual_own_vs_expert``
   pairs the two per sample (PSNR averaged over the 9 frames): the mean difference with its standard
   error, the share of samples closer to their own true future, and the PSNR between the two true
   futures (how far apart the targets are: two near-identical futures cannot be told apart);
@@ -208,7 +208,7 @@ def evaluate_world_model(
         "counterfactual_vs_true_counterfactual": _per_frame(gen["counterfactual"], true["counterfactual"]),
         "counterfactual_vs_true_expert": _per_frame(gen["counterfactual"], true["expert"]),
         "vae_round_trip_expert": _per_frame(round_trip, true["expert"]),
-        "counterfactualown_vs_expert": own_vs_expert(
+        "counterfactual_own_vs_expert": own_vs_expert(
             gen["counterfactual"], true["counterfactual"], true["expert"]
         ),
         "fid_fvd": (
@@ -392,7 +392,7 @@ def format_report(report: dict) -> str:
         row = report[key]
         frames = " ".join(f"{value:.1f}" for value in row["psnr"])
         lines.append(f"{key:<40}{row['mean_psnr']:>9.2f}{row['mean_ssim']:>7.3f}   {frames}")
-    paired = report["counterfactualown_vs_expert"]
+    paired = report["counterfactual_own_vs_expert"]
     lines.append(
         f"counterfactual, own minus expert true future: {paired['mean_psnr_difference_db']:+.3f} dB "
         f"(standard error {paired['stderr_db']:.3f}, own closer in {100 * paired['rows_own_better']:.0f}% "

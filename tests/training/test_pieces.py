@@ -95,12 +95,12 @@ def test_world_model_evaluation_report(workspace, tmp_path):
     assert swap["true_futures_mse"] > 0
     assert all(row["own_mse"] > 0 and row["ratio"] != 1.0 for row in swap["timesteps"])
     assert "trajectory swap" in format_report(report)
-    paired = report["counterfactualown_vs_expert"]
+    paired = report["counterfactual_own_vs_expert"]
     assert paired["samples"] == 1 and np.isfinite(paired["mean_psnr_difference_db"])
     assert "own minus expert" in format_report(report)
 
 
-def testown_vs_expert_pairs_each_counterfactual_with_both_true_futures():
+def test_own_vs_expert_pairs_each_counterfactual_with_both_true_futures():
     rng = np.random.default_rng(0)
     own = rng.integers(0, 256, size=(3, 9, 8, 8, 3)).astype(np.uint8)
     expert = np.clip(own.astype(int) + rng.integers(-60, 61, size=own.shape), 0, 255).astype(np.uint8)
