@@ -21,6 +21,20 @@ def _equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def _short_run(workspace, tmp_path, init: str, **knobs):
+    """Options for a 2-step run from checkpoint ``init`` into ``tmp_path`` (out/, run/)."""
+    return replace(
+        workspace.options,
+        init=str(workspace.checkpoints[init]),
+        out=str(tmp_path / "out"),
+        run_dir=str(tmp_path / "run"),
+        steps=2,
+        batch_size=3,
+        lr=1e-2,
+        **knobs,
+    )
+
+
 def test_each_phase_trains_its_parts_and_freezes_the_rest(workspace):
     fresh = WorldDrive.from_preset("cpu", seed=0)
     vae, world, planner, final = (
@@ -86,17 +100,8 @@ def test_finetune_trains_the_inherited_copies_and_reinit_starts_a_fresh_planner(
     assert _equal(_state(model.planner.decoder), _state(fresh.decoder))
     assert not _equal(_state(model.planner.decoder), _state(init.planner.decoder))
     assert _equal(_state(model.planner.trajectory_encoder), _state(init.trajectory_encoder))
-    options = replace(
-        workspace.options,
-        init=str(workspace.checkpoints["planner"]),
-        out=str(tmp_path / "out"),
-        run_dir=str(tmp_path / "run"),
-        steps=2,
-        batch_size=3,
-        lr=1e-2,
-        representation="finetune",
-        reinit_planner=True,
-        seed=5,
+    options = _short_run(
+        workspace, tmp_path, "planner", representation="finetune", reinit_planner=True, seed=5
     )
     run_phase("planner", options)
     tuned = WorldDrive.from_pretrained(tmp_path / "out")
@@ -109,17 +114,7 @@ def test_finetune_trains_the_inherited_copies_and_reinit_starts_a_fresh_planner(
 
 def test_keep_planner_trains_the_world_model_and_leaves_what_the_planner_reads(workspace, tmp_path):
     init = WorldDrive.from_pretrained(workspace.checkpoints["rewarder"])  # trained planner + rewarder
-    options = replace(
-        workspace.options,
-        init=str(workspace.checkpoints["rewarder"]),
-        out=str(tmp_path / "out"),
-        run_dir=str(tmp_path / "run"),
-        steps=2,
-        batch_size=3,
-        lr=1e-2,
-        keep_planner=True,
-    )
-    run_phase("world-model", options)
+    run_phase("world-model", _short_run(workspace, tmp_path, "rewarder", keep_planner=True))
     kept = WorldDrive.from_pretrained(tmp_path / "out")
     for name in ("trajectory_encoder", "world_model"):
         assert not _equal(_state(getattr(kept, name)), _state(getattr(init, name))), name
