@@ -218,7 +218,12 @@ async def plan(
 
             def decode() -> tuple[list[np.ndarray], object]:
                 images = decode_frames(
-                    blobs, "frames", NUM_HISTORY_FRAMES, settings.max_image_pixels, engine.image_size
+                    blobs,
+                    "frames",
+                    NUM_HISTORY_FRAMES,
+                    settings.max_image_pixels,
+                    engine.image_size,
+                    planner.decode_helper,
                 )
                 return images, engine.prepare(images)
 

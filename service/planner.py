@@ -15,6 +15,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -156,12 +157,16 @@ class PlanService:
         self.prepare_time = RecentTimes(window=63, quantile=0.5)
         self._preparing = 0  # admitted requests not yet submitted (event loop only): they queue first
         self.loop_lag = LoopLagMonitor(on_change=metrics.loop_lag.set)
+        # Decodes half of each request's frames beside the request's own thread (settings.parallel_decode).
+        self.decode_helper: ThreadPoolExecutor | None = None
 
     async def start(self) -> None:
         began = time.perf_counter()
         await asyncio.to_thread(self._load_and_warm)
         assert self.batcher is not None
         self.batcher.start()
+        if self.settings.parallel_decode:
+            self.decode_helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-decode")
         if self.settings.loop_lag_shedding:
             self.loop_lag.start()
         self.load_seconds = time.perf_counter() - began
@@ -211,6 +216,8 @@ class PlanService:
         await self.loop_lag.stop()
         if self.batcher is not None:
             await asyncio.to_thread(self.batcher.stop, self.settings.drain_timeout_s)
+        if self.decode_helper is not None:
+            self.decode_helper.shutdown(wait=False, cancel_futures=True)
 
     def readiness(self) -> tuple[bool, str]:
         if self.engine is None:

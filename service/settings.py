@@ -110,6 +110,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(
         default=4096 * 4096, ge=1, description="largest decoded frame, width x height (decompression bombs)"
     )
+    parallel_decode: bool = Field(
+        default=True,
+        description="decode half of a /plan request's four frames on a helper thread while the request's "
+        "own thread decodes the rest (Pillow releases the GIL): less latency when a core is idle",
+    )
 
     # --- security and shutdown ---
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(

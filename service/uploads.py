@@ -18,6 +18,7 @@ import binascii
 import io
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import Executor
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -139,7 +140,35 @@ def decode_frames(
     expected: int,
     max_pixels: int,
     min_size: tuple[int, int] | None = None,
+    helper: Executor | None = None,
 ) -> list[np.ndarray]:
-    """Check the count, then decode every frame (``field[i]`` names a bad one)."""
+    """Check the count, then decode every frame (``field[i]`` names the first bad one).
+
+    With a ``helper`` executor the first half of the frames decode there while the caller decodes
+    the rest (Pillow releases the GIL while it decodes), so one request's decode takes about half
+    the time on an otherwise idle core.
+    """
     check_count(blobs, field, expected)
-    return [decode_image(blob, f"{field}[{index}]", max_pixels, min_size) for index, blob in enumerate(blobs)]
+
+    def decode(index: int) -> np.ndarray:
+        return decode_image(blobs[index], f"{field}[{index}]", max_pixels, min_size)
+
+    if helper is None or len(blobs) < 2:
+        return [decode(index) for index in range(len(blobs))]
+    half = len(blobs) // 2
+    try:
+        offloaded = [helper.submit(decode, index) for index in range(half)]
+    except RuntimeError:  # the helper was shut down (the service is stopping): decode here
+        return [decode(index) for index in range(len(blobs))]
+    own: list[np.ndarray] = []
+    own_error: ApiError | None = None
+    for index in range(half, len(blobs)):
+        try:
+            own.append(decode(index))
+        except ApiError as error:  # a lower index may fail too: that one is reported
+            own_error = error
+            break
+    images = [future.result() for future in offloaded]
+    if own_error is not None:
+        raise own_error
+    return images + own
