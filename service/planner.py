@@ -217,7 +217,7 @@ class PlanService:
         if self.batcher is not None:
             await asyncio.to_thread(self.batcher.stop, self.settings.drain_timeout_s)
         if self.decode_helper is not None:
-            self.decode_helper.shutdown(wait=False, cancel_futures=True)
+            self.decode_helper.shutdown(wait=False)  # decodes already queued still finish
 
     def readiness(self) -> tuple[bool, str]:
         if self.engine is None:

@@ -145,8 +145,8 @@ def decode_frames(
     """Check the count, then decode every frame (``field[i]`` names the first bad one).
 
     With a ``helper`` executor the first half of the frames decode there while the caller decodes
-    the rest (Pillow releases the GIL while it decodes), so one request's decode takes about half
-    the time on an otherwise idle core.
+    the rest (Pillow releases the GIL while it decodes): on an otherwise idle core one request's
+    decode takes less time (about a fifth less in the 2-core machine's server, service/README.md).
     """
     check_count(blobs, field, expected)
 
