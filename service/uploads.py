@@ -160,15 +160,10 @@ def decode_frames(
         offloaded = [helper.submit(decode, index) for index in range(half)]
     except RuntimeError:  # the helper was shut down (the service is stopping): decode here
         return [decode(index) for index in range(len(blobs))]
-    own: list[np.ndarray] = []
-    own_error: ApiError | None = None
-    for index in range(half, len(blobs)):
-        try:
-            own.append(decode(index))
-        except ApiError as error:  # a lower index may fail too: that one is reported
-            own_error = error
-            break
-    images = [future.result() for future in offloaded]
-    if own_error is not None:
-        raise own_error
-    return images + own
+    try:
+        own = [decode(index) for index in range(half, len(blobs))]
+    except ApiError:
+        for future in offloaded:  # a lower index that failed too is the one reported
+            future.result()
+        raise
+    return [future.result() for future in offloaded] + own
