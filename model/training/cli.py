@@ -303,6 +303,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
         evaluate_model_epdms,
         format_reports,
         gap_closed,
+        paired_vs_planner,
         table_rows,
     )
     from model.worlddrive import WorldDrive
@@ -362,6 +363,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
         "rows": table_rows(reports),
         "served_row": served,
         "gap_closed_vs_constant_velocity": gap,
+        "paired_vs_planner": {e.name: paired_vs_planner(e, args.metric) for e in evaluations},
         "seconds": {e.name: {"plan": e.plan_seconds, "score": e.score_seconds} for e in evaluations},
     }
     _write_json(out, args.json_out)
@@ -381,6 +383,13 @@ def _eval_plan(args: argparse.Namespace) -> int:
         print(
             f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert {args.metric.upper()} gap"
         )
+    print(f"\nPaired {args.metric.upper()} difference from the same model's planner alone, same samples:")
+    for name, variants in out["paired_vs_planner"].items():
+        for variant, d in variants.items():
+            print(
+                f"  {name}: {variant:<20} {100 * d['mean']:+6.2f} +- {100 * d['standard_error']:.2f} "
+                f"(better in {100 * d['better']:.0f} %, worse in {100 * d['worse']:.0f} %)"
+            )
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
     return 0
 

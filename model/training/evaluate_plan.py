@@ -136,6 +136,32 @@ def gap_closed(pdms: float, constant_velocity: float, expert: float) -> float:
     return float("nan") if abs(gap) < 1e-12 else (pdms - constant_velocity) / gap
 
 
+def paired_difference(report: PlannerReport, reference: PlannerReport, key: str = "pdms") -> dict[str, float]:
+    """Mean per-sample difference ``report - reference`` of ``key`` on the same samples, with its
+    standard error (sample std / sqrt(n)) and the shares of samples where it is above / below 0."""
+    if len(report.rows) != len(reference.rows) or not report.rows:
+        raise ValueError(f"{report.name} and {reference.name} must score the same, non-empty samples")
+    diff = np.array([a[key] - b[key] for a, b in zip(report.rows, reference.rows, strict=True)])
+    se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+    return {
+        "mean": float(diff.mean()),
+        "standard_error": se,
+        "better": float(np.mean(diff > 1e-9)),
+        "worse": float(np.mean(diff < -1e-9)),
+        "samples": len(diff),
+    }
+
+
+def paired_vs_planner(evaluation: PlanEvaluation, key: str = "pdms") -> dict[str, dict[str, float]]:
+    """``paired_difference`` of each of ``evaluation``'s rows against its own planner-alone row."""
+    planner = evaluation.reports["planner"]
+    return {
+        variant: paired_difference(report, planner, key)
+        for variant, report in evaluation.reports.items()
+        if variant != "planner"
+    }
+
+
 def format_reports(reports: list[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS) -> str:
     """The NAVSIM-style table (sub-scores and PDMS, or ``columns``, in %), with a name column as wide
     as needed."""
@@ -163,6 +189,8 @@ __all__ = [
     "format_reports",
     "gap_closed",
     "model_inputs",
+    "paired_difference",
+    "paired_vs_planner",
     "plan_function",
     "table_rows",
 ]

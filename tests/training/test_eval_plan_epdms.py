@@ -40,6 +40,9 @@ def test_eval_plan_epdms_json_reports_the_model_beside_the_baselines(tmp_path, c
         model = rows[name]
         multiplier = model["nc"] * model["dac"] * model["ddc"] * model["tlc"]
         assert model["epdms"] <= multiplier + 1e-9  # the multiplicative terms bound EPDMS
+    paired = out["paired_vs_planner"]["worlddrive"]["rewarder top-5"]
+    difference = rows["worlddrive: rewarder top-5"]["epdms"] - rows["worlddrive: planner"]["epdms"]
+    assert paired["samples"] == 3 and abs(paired["mean"] - difference) < 1e-9
 
     # the hard split defaults to reactive traffic and two stages, as `eval baselines` does
     assert (

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from model.data.generate import iter_split
+from model.evaluation.runner import PlannerReport
 from model.training.distributed import DistributedContext
-from model.training.evaluate_plan import evaluate_model, gap_closed
+from model.training.evaluate_plan import evaluate_model, gap_closed, paired_difference
 from model.training.evaluate_world_model import (
     SWAP_TIMESTEPS,
     evaluate_world_model,
@@ -73,6 +74,18 @@ def test_plan_evaluation_rows_are_consistent(workspace):
     assert np.array_equal(pdms["planner"], pdms["rewarder top-1"])  # top-1 by S is the planner's plan
     assert (pdms["oracle best-of-6"] >= pdms["planner"]).all()
     assert (pdms["oracle best-of-6"] >= pdms["rewarder top-5"]).all()
+
+
+def test_paired_difference_is_the_mean_per_sample_difference_with_its_standard_error():
+    reference = PlannerReport("a", [{"pdms": v} for v in (0.5, 0.8, 1.0, 0.2)])
+    report = PlannerReport("b", [{"pdms": v} for v in (0.7, 0.8, 0.9, 0.6)])
+    paired = paired_difference(report, reference)
+    # differences 0.2, 0, -0.1, 0.4: mean 0.125, sample std 0.222..., s.e. = std / 2
+    assert paired["mean"] == pytest.approx(0.125)
+    assert paired["standard_error"] == pytest.approx(np.std([0.2, 0, -0.1, 0.4], ddof=1) / 2)
+    assert (paired["better"], paired["worse"], paired["samples"]) == (0.5, 0.25, 4)
+    with pytest.raises(ValueError, match="same, non-empty samples"):
+        paired_difference(report, PlannerReport("c", reference.rows[:3]))
 
 
 def test_world_model_evaluation_report(workspace, tmp_path):
