@@ -384,10 +384,13 @@ def _eval_plan(args: argparse.Namespace) -> int:
             f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert {args.metric.upper()} gap"
         )
     print(f"\nPaired {args.metric.upper()} difference from the same model's planner alone, same samples:")
+    labels = {(n, v): f"{n}: {v}" for n, variants in out["paired_vs_planner"].items() for v in variants}
+    width = max(map(len, labels.values()), default=0) + 2
     for name, variants in out["paired_vs_planner"].items():
         for variant, d in variants.items():
             print(
-                f"  {name}: {variant:<20} {100 * d['mean']:+6.2f} +- {100 * d['standard_error']:.2f} "
+                f"  {labels[name, variant]:<{width}}{100 * d['mean']:+6.2f} "
+                f"+- {100 * d['standard_error']:.2f} "
                 f"(better in {100 * d['better']:.0f} %, worse in {100 * d['worse']:.0f} %)"
             )
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
