@@ -17,11 +17,15 @@ def test_cached_padding_path_equals_full_clip_encoding():
         cached_again = vae.encode_history(frames)  # now served from the padding cache
         full = vae.encode_history_reference(frames)
     assert cached.shape == (2, 2, 16, 8, 16)
-    torch.testing.assert_close(cached, full, atol=1e-5, rtol=1e-4)
-    torch.testing.assert_close(cached_again, full, atol=1e-5, rtol=1e-4)
+    # fp32 summation order differs between oneDNN's kernels for the two clip lengths: on a 2-core AMD
+    # EPYC the paths differ by up to 6e-5 (latents of std 0.35; 1e-5 held on the Xeon). A wrong padding
+    # or cache is off by orders of magnitude more.
+    tolerance = {"atol": 2e-4, "rtol": 1e-4}
+    torch.testing.assert_close(cached, full, **tolerance)
+    torch.testing.assert_close(cached_again, full, **tolerance)
     with torch.no_grad():  # a single row (encoded as two identical rows on CPU in fp32) gives the same values
         single = vae.encode_history(frames[1:])
-    torch.testing.assert_close(single[0], full[1], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(single[0], full[1], **tolerance)
     # The zero-padding latent frame is the same for every input.
     torch.testing.assert_close(cached[0, 0], cached[1, 0])
     assert not torch.allclose(cached[0, 1], cached[1, 1])
