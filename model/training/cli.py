@@ -384,12 +384,12 @@ def _eval_plan(args: argparse.Namespace) -> int:
             f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert {args.metric.upper()} gap"
         )
     print(f"\nPaired {args.metric.upper()} difference from the same model's planner alone, same samples:")
-    labels = {(n, v): f"{n}: {v}" for n, variants in out["paired_vs_planner"].items() for v in variants}
-    width = max(map(len, labels.values()), default=0) + 2
-    for name, variants in out["paired_vs_planner"].items():
+    paired = out["paired_vs_planner"]
+    width = max((len(f"{n}: {v}") for n, variants in paired.items() for v in variants), default=0) + 2
+    for name, variants in paired.items():
         for variant, d in variants.items():
             print(
-                f"  {labels[name, variant]:<{width}}{100 * d['mean']:+6.2f} "
+                f"  {f'{name}: {variant}':<{width}}{100 * d['mean']:+6.2f} "
                 f"+- {100 * d['standard_error']:.2f} "
                 f"(better in {100 * d['better']:.0f} %, worse in {100 * d['worse']:.0f} %)"
             )
