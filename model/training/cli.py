@@ -236,6 +236,13 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str, curriculum: bo
             default=None,
             help="prepared candidates to reuse (same frozen planner); default RUN_DIR/candidates",
         )
+        parser.add_argument(
+            "--candidate-sampling",
+            choices=("paper", "served"),
+            default="paper",
+            help="the 7 candidates per row: the paper's top-1 + 3 lowest-PDMS + 3 random of the top-16 "
+            "(default), or the served top-5 + the 2 lowest-PDMS of the rest (an ablation)",
+        )
         if curriculum:
             return
         parser.add_argument(

@@ -61,6 +61,7 @@ class PhaseOptions:
     keep_planner: bool = False  # world model: adapter frozen, planner and rewarder of ``init`` kept
     representation: str = "inherited"
     align_weight: float = 1.0
+    candidate_sampling: str = "paper"  # rewarder: "paper" (top-1, 3 lowest, 3 random) or "served"
     stop_after: int | None = None  # save and stop at this step (continue with a rerun)
 
     def train_config(self) -> TrainConfig:
@@ -222,6 +223,7 @@ def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
             seed=options.seed,
             workers=options.workers,
             progress=options.progress,
+            sampling=options.candidate_sampling,
         )
     barrier(context)
     if options.reinit_rewarder:

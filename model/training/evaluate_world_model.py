@@ -8,9 +8,10 @@ TRUE future along each trajectory, per future frame:
 - PSNR and SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, per RGB channel, averaged);
 - for the counterfactual, also against the EXPERT's true future: a model that follows the
   trajectory scores clearly higher against its own true future. ``counterfactual_own_vs_expert``
-  pairs the two per sample (PSNR averaged over the 9 frames): the mean difference with its standard
-  error, the share of samples closer to their own true future, and the PSNR between the two true
-  futures (how far apart the targets are: two near-identical futures cannot be told apart);
+  pairs the two per sample (PSNR averaged over the 9 frames, and per frame): the mean difference
+  with its standard error, the share of samples closer to their own true future, and the PSNR
+  between the two true futures (how far apart the targets are: two near-identical futures cannot
+  be told apart);
 - the VAE round trip of the true expert future (encode -> decode), the ceiling any generation can
   reach through this VAE.
 
@@ -92,23 +93,29 @@ def _per_frame(generated: np.ndarray, reference: np.ndarray) -> dict[str, list[f
     }
 
 
-def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) -> dict[str, float]:
-    """Per-sample PSNR (mean over frames) of counterfactual videos against their own true future minus
-    against the expert's: (B, 9, H, W, 3) each."""
+def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) -> dict:
+    """Per-sample PSNR of counterfactual videos against their own true future minus against the
+    expert's, (B, 9, H, W, 3) each: averaged over the frames, and per frame (the two trajectories
+    part with time, so the later frames are where the difference can show)."""
 
-    def per_sample(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return np.array(
-            [np.mean([psnr(x[f], y[f]) for f in range(len(x))]) for x, y in zip(a, b, strict=True)]
-        )
+    def per_frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # (B, 9)
+        return np.array([[psnr(x[f], y[f]) for f in range(len(x))] for x, y in zip(a, b, strict=True)])
 
-    difference = per_sample(generated, own) - per_sample(generated, expert)
-    count = len(difference)
+    def stderr(values: np.ndarray) -> np.ndarray:
+        count = len(values)
+        return values.std(axis=0, ddof=1) / np.sqrt(count) if count > 1 else np.full(values.shape[1:], np.nan)
+
+    frames = per_frame(generated, own) - per_frame(generated, expert)
+    difference = frames.mean(axis=1)
     return {
-        "samples": count,
+        "samples": len(difference),
         "mean_psnr_difference_db": float(difference.mean()),
-        "stderr_db": float(difference.std(ddof=1) / np.sqrt(count)) if count > 1 else float("nan"),
+        "stderr_db": float(stderr(difference[:, None])[0]),
         "rows_own_better": float((difference > 0).mean()),
-        "true_futures_psnr_db": float(per_sample(own, expert).mean()),
+        "true_futures_psnr_db": float(per_frame(own, expert).mean()),
+        "per_frame_difference_db": [float(v) for v in frames.mean(axis=0)],
+        "per_frame_stderr_db": [float(v) for v in stderr(frames)],
+        "per_frame_rows_own_better": [float(v) for v in (frames > 0).mean(axis=0)],
     }
 
 
@@ -397,6 +404,13 @@ def format_report(report: dict) -> str:
         f"counterfactual, own minus expert true future: {paired['mean_psnr_difference_db']:+.3f} dB "
         f"(standard error {paired['stderr_db']:.3f}, own closer in {100 * paired['rows_own_better']:.0f}% "
         f"of {paired['samples']} samples; the two true futures: {paired['true_futures_psnr_db']:.2f} dB)"
+    )
+    lines.append(
+        "  per frame (0.5 .. 4.5 s), dB +- standard error: "
+        + "  ".join(
+            f"{d:+.2f} +- {e:.2f}"
+            for d, e in zip(paired["per_frame_difference_db"], paired["per_frame_stderr_db"], strict=True)
+        )
     )
     swap = report["trajectory_swap"]
     lines.append(

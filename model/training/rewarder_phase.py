@@ -2,7 +2,9 @@
 
 Candidates come from the frozen planner: its top-16 anchors by the score S, as anchor + predicted
 offset, each PDM-scored against the true scene. Seven are kept per row: the top-1, the 3
-lowest-PDMS and 3 drawn at random from the rest. Targets: true PDMS (the Bradley-Terry oracle,
+lowest-PDMS and 3 drawn at random from the rest (``sampling="paper"``); or, as an ablation, the
+served top-5 that the rewarder chooses among at inference and the 2 lowest-PDMS of the rest
+(``sampling="served"``). Targets: true PDMS (the Bradley-Terry oracle,
 L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
 (time-averaged; all candidates of a row share one noise draw, reference 1.11). Both are computed
 once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
@@ -32,11 +34,23 @@ POOL_SIZE = 16  # top-16 by S
 NUM_LOW = 3
 NUM_RANDOM = 3
 NUM_CANDIDATES = 1 + NUM_LOW + NUM_RANDOM
+SERVED_TOP_K = 5  # the paper's K, the service's default
+CANDIDATE_SAMPLINGS = ("paper", "served")
 CANDIDATE_FILES = ("anchors", "offsets", "pdms", "targets")
 
 
-def choose_candidates(pdms: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Indices into a row's score-ordered pool: [0 (top-1), 3 lowest PDMS of the rest, 3 random others]."""
+def choose_candidates(pdms: np.ndarray, rng: np.random.Generator, sampling: str = "paper") -> np.ndarray:
+    """Indices into a row's score-ordered pool of ``NUM_CANDIDATES``.
+
+    ``paper``: [0 (top-1), the 3 lowest PDMS of the rest, 3 random others]. ``served``: [0..4 (the
+    top-5 the rewarder picks from when served), the 2 lowest PDMS of the rest]; ``rng`` is unused.
+    """
+    if sampling == "served":
+        rest = np.arange(SERVED_TOP_K, len(pdms))
+        low = rest[np.argsort(pdms[rest], kind="stable")[: NUM_CANDIDATES - SERVED_TOP_K]]
+        return np.concatenate([np.arange(SERVED_TOP_K), low])
+    if sampling != "paper":
+        raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
     rest = np.arange(1, len(pdms))
     low = rest[np.argsort(pdms[rest], kind="stable")[:NUM_LOW]]
     others = np.setdiff1d(rest, low)
@@ -72,15 +86,23 @@ def prepare_candidates(
     batch_size: int = 32,
     workers: int = 2,
     progress: bool = True,
+    sampling: str = "paper",
 ) -> Path:
-    """Write the rewarder's candidates and targets for rows ``0 .. count-1`` into ``out_dir``."""
+    """Write the rewarder's candidates and targets for rows ``0 .. count-1`` into ``out_dir``.
+
+    Candidates already there are reused when their count and sampling match, else computed again.
+    """
     from tqdm import tqdm
 
+    if sampling not in CANDIDATE_SAMPLINGS:
+        raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
     out = Path(out_dir)
     count = len(latents) if count is None else min(count, len(latents))
     meta_path = out / "candidates.json"
-    if meta_path.is_file() and json.loads(meta_path.read_text()).get("count") == count:
-        return out
+    if meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        if (meta.get("count"), meta.get("sampling", "paper")) == (count, sampling):
+            return out
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
     latent_shape = latents.history.shape[2:]
@@ -108,7 +130,9 @@ def prepare_candidates(
                 pool.map(_score_pool, jobs) if pool is not None else [_score_pool(job) for job in jobs]
             )
             rngs = [np.random.default_rng([seed, int(i)]) for i in rows]
-            chosen = np.stack([choose_candidates(p, r) for p, r in zip(pool_pdms, rngs, strict=True)])
+            chosen = np.stack(
+                [choose_candidates(p, r, sampling) for p, r in zip(pool_pdms, rngs, strict=True)]
+            )
             pick = torch.from_numpy(chosen).to(model.device)
             gather = pick[..., None, None].expand(-1, -1, NUM_POSES, 3)
             anchors = torch.gather(top.anchors, 1, gather)
@@ -128,7 +152,8 @@ def prepare_candidates(
             pool.join()
     for name, array in result.items():
         np.save(out / f"{name}.npy", array)
-    meta_path.write_text(json.dumps({"count": count, "seed": seed, "frames": frames.root.name}))
+    meta = {"count": count, "seed": seed, "sampling": sampling, "frames": frames.root.name}
+    meta_path.write_text(json.dumps(meta))
     return out
 
 

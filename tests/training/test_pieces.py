@@ -51,6 +51,15 @@ def test_candidates_are_top1_three_lowest_and_three_others():
     assert not set(chosen[4:]) & {0, 1, 3, 5}
 
 
+def test_served_candidates_are_the_served_top5_and_the_two_lowest_of_the_rest():
+    pdms = np.array([0.9, 0.1, 0.95, 0.2, 0.8, 0.3, 0.7, 0.6, 0.99, 0.5, 0.4, 0.65, 0.85, 0.75, 0.55, 0.45])
+    chosen = choose_candidates(pdms, np.random.default_rng(0), sampling="served")
+    assert list(chosen) == [0, 1, 2, 3, 4, 5, 10]  # rows 1 and 3 are lower but already in the top-5
+    assert len(chosen) == NUM_CANDIDATES
+    with pytest.raises(ValueError, match="sampling"):
+        choose_candidates(pdms, np.random.default_rng(0), sampling="top5")
+
+
 def test_image_metrics():
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (32, 48, 3), dtype=np.uint8)
@@ -126,6 +135,15 @@ def test_own_vs_expert_pairs_each_counterfactual_with_both_true_futures():
     assert ignores["rows_own_better"] == 0.0
     assert ignores["mean_psnr_difference_db"] == pytest.approx(-follows["mean_psnr_difference_db"])
     assert ignores["true_futures_psnr_db"] == pytest.approx(follows["true_futures_psnr_db"])
+    # Per frame: a video that follows the expert for 0.5..2.5 s and its own trajectory after.
+    near_expert = np.clip(expert.astype(int) + rng.integers(-5, 6, size=own.shape), 0, 255).astype(np.uint8)
+    late = np.concatenate([near_expert[:, :5], near_own[:, 5:]], axis=1)
+    parted = own_vs_expert(late, own, expert)
+    frames = np.array(parted["per_frame_difference_db"])
+    assert len(frames) == len(parted["per_frame_stderr_db"]) == 9
+    assert (frames[:5] < -10).all() and (frames[5:] > 10).all()
+    assert parted["per_frame_rows_own_better"] == [0.0] * 5 + [1.0] * 4
+    assert frames.mean() == pytest.approx(parted["mean_psnr_difference_db"])
 
 
 def test_trajectory_swap_ratio_is_one_when_the_dit_cannot_see_the_trajectory(workspace):
