@@ -101,7 +101,7 @@ def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) ->
     def per_frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # (B, 9)
         return np.array([[psnr(x[f], y[f]) for f in range(len(x))] for x, y in zip(a, b, strict=True)])
 
-    def stderr(values: np.ndarray) -> np.ndarray:
+    def stderr(values: np.ndarray) -> np.ndarray:  # of the mean over axis 0
         count = len(values)
         return values.std(axis=0, ddof=1) / np.sqrt(count) if count > 1 else np.full(values.shape[1:], np.nan)
 
@@ -110,7 +110,7 @@ def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) ->
     return {
         "samples": len(difference),
         "mean_psnr_difference_db": float(difference.mean()),
-        "stderr_db": float(stderr(difference[:, None])[0]),
+        "stderr_db": float(stderr(difference)),
         "rows_own_better": float((difference > 0).mean()),
         "true_futures_psnr_db": float(per_frame(own, expert).mean()),
         "per_frame_difference_db": [float(v) for v in frames.mean(axis=0)],
