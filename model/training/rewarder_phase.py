@@ -34,21 +34,25 @@ POOL_SIZE = 16  # top-16 by S
 NUM_LOW = 3
 NUM_RANDOM = 3
 NUM_CANDIDATES = 1 + NUM_LOW + NUM_RANDOM
-SERVED_TOP_K = 5  # the paper's K, the service's default
 CANDIDATE_SAMPLINGS = ("paper", "served")
 CANDIDATE_FILES = ("anchors", "offsets", "pdms", "targets")
 
 
-def choose_candidates(pdms: np.ndarray, rng: np.random.Generator, sampling: str = "paper") -> np.ndarray:
+def choose_candidates(
+    pdms: np.ndarray, rng: np.random.Generator, sampling: str = "paper", served_k: int = 5
+) -> np.ndarray:
     """Indices into a row's score-ordered pool of ``NUM_CANDIDATES``.
 
-    ``paper``: [0 (top-1), the 3 lowest PDMS of the rest, 3 random others]. ``served``: [0..4 (the
-    top-5 the rewarder picks from when served), the 2 lowest PDMS of the rest]; ``rng`` is unused.
+    ``paper``: [0 (top-1), the 3 lowest PDMS of the rest, 3 random others]. ``served``: [0 ..
+    served_k-1 (the top-K the rewarder picks from when served, ``config.topk``), the lowest PDMS of
+    the rest to fill up]; ``rng`` is unused.
     """
     if sampling == "served":
-        rest = np.arange(SERVED_TOP_K, len(pdms))
-        low = rest[np.argsort(pdms[rest], kind="stable")[: NUM_CANDIDATES - SERVED_TOP_K]]
-        return np.concatenate([np.arange(SERVED_TOP_K), low])
+        if not 1 <= served_k < NUM_CANDIDATES:
+            raise ValueError(f"served_k must be within 1..{NUM_CANDIDATES - 1}, got {served_k}")
+        rest = np.arange(served_k, len(pdms))
+        low = rest[np.argsort(pdms[rest], kind="stable")[: NUM_CANDIDATES - served_k]]
+        return np.concatenate([np.arange(served_k), low])
     if sampling != "paper":
         raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
     rest = np.arange(1, len(pdms))
@@ -131,7 +135,10 @@ def prepare_candidates(
             )
             rngs = [np.random.default_rng([seed, int(i)]) for i in rows]
             chosen = np.stack(
-                [choose_candidates(p, r, sampling) for p, r in zip(pool_pdms, rngs, strict=True)]
+                [
+                    choose_candidates(p, r, sampling, model.config.topk)
+                    for p, r in zip(pool_pdms, rngs, strict=True)
+                ]
             )
             pick = torch.from_numpy(chosen).to(model.device)
             gather = pick[..., None, None].expand(-1, -1, NUM_POSES, 3)
