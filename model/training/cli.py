@@ -134,6 +134,20 @@ def register(cli) -> None:
     world.add_argument("--json", action="store_true")
     world.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
+    heads = cli.add_command(
+        "planner-heads",
+        "where the planner's top-1 loses PDMS: its pick beside the picks with the true sub-scores of one "
+        "head or all five (every anchor PDM-scored), and each head's error",
+        _eval_planner_heads,
+        group="eval",
+    )
+    heads.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    heads.add_argument("--samples", type=_positive, default=300, help="samples of the split (default 300)")
+    heads.add_argument("--split", choices=("train", "val", "test"), default="test")
+    heads.add_argument("--threads", type=_positive, default=2)
+    heads.add_argument("--json", action="store_true")
+    heads.add_argument("--json-out", default=None, help="also write the JSON report to this file")
+
 
 def _positive(text: str) -> int:
     value = int(text)
@@ -428,6 +442,28 @@ def _eval_world_model(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     print(format_report(report))
+    return 0
+
+
+def _eval_planner_heads(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.generate import iter_split
+    from model.training.diagnose_planner import collect_head_inputs, diagnose_heads, format_diagnosis
+    from model.worlddrive import WorldDrive
+
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    samples = list(iter_split(args.split, args.samples))
+    report = diagnose_heads(collect_head_inputs(model, samples))
+    report.update(split=args.split, checkpoint=args.checkpoint)
+    _write_json(report, args.json_out)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    title = f"Planner heads, {args.split} split, {report['samples']} samples ({args.checkpoint}; PDMS in %)"
+    print(format_diagnosis(report, title))
     return 0
 
 
