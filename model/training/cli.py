@@ -81,7 +81,6 @@ def register(cli) -> None:
         _eval_plan,
         group="eval",
     )
-    plan.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
     add_scoring_arguments(plan)
     plan.add_argument(
@@ -102,9 +101,7 @@ def register(cli) -> None:
     plan.add_argument("--no-baselines", action="store_true", help="skip the benchmark baselines")
     plan.add_argument("--vocabulary-samples", type=_positive, default=4096)
     plan.add_argument("--anchors-cache-dir", default="var/cache")
-    plan.add_argument("--threads", type=_positive, default=2)
-    plan.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
-    plan.add_argument("--json-out", default=None, help="also write the JSON report to this file")
+    _add_report_arguments(plan)
 
     world = cli.add_command(
         "world-model",
@@ -114,7 +111,6 @@ def register(cli) -> None:
         _eval_world_model,
         group="eval",
     )
-    world.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     world.add_argument("--samples", type=_positive, default=32, help="test samples (default 32)")
     world.add_argument("--split", choices=("train", "val", "test"), default="test")
     world.add_argument("--steps", type=_positive, default=None, help="sampling steps (default: the preset's)")
@@ -130,9 +126,7 @@ def register(cli) -> None:
         "2-core machine)",
     )
     world.add_argument("--seed", type=int, default=0)
-    world.add_argument("--threads", type=_positive, default=2)
-    world.add_argument("--json", action="store_true")
-    world.add_argument("--json-out", default=None, help="also write the JSON report to this file")
+    _add_report_arguments(world)
 
     heads = cli.add_command(
         "planner-heads",
@@ -141,12 +135,17 @@ def register(cli) -> None:
         _eval_planner_heads,
         group="eval",
     )
-    heads.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
     heads.add_argument("--samples", type=_positive, default=300, help="samples of the split (default 300)")
     heads.add_argument("--split", choices=("train", "val", "test"), default="test")
-    heads.add_argument("--threads", type=_positive, default=2)
-    heads.add_argument("--json", action="store_true")
-    heads.add_argument("--json-out", default=None, help="also write the JSON report to this file")
+    _add_report_arguments(heads)
+
+
+def _add_report_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--checkpoint``, ``--threads``, ``--json`` and ``--json-out`` of an eval command."""
+    parser.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    parser.add_argument("--threads", type=_positive, default=2)
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+    parser.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
 
 def _positive(text: str) -> int:
