@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 from model.data.sample import DrivingSample
-from model.evaluation.pdm import PDMScorer
 from model.planner import SIM_KEYS, planner_scores
 from model.training.evaluate_plan import model_inputs
+from model.training.frame_cache import anchor_targets
 from model.worlddrive import WorldDrive
 
 TRUE_LOGIT_CLAMP = 1e-4  # true sub-scores of 0 / 1 become logits of about -/+ 9.2
@@ -45,13 +45,8 @@ class HeadInputs:
 
 def score_every_anchor(samples: list[DrivingSample], anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(B, N, 5) true sub-scores in SIM_KEYS order and (B, N) PDMS of every anchor in every sample."""
-    scorer = PDMScorer()
-    sims, pdms = [], []
-    for sample in samples:
-        result = scorer.score(anchors.astype(np.float64), sample.scorer_context())
-        sims.append(np.stack([getattr(result, key) for key in SIM_KEYS], axis=-1))
-        pdms.append(result.pdms)
-    return np.stack(sims).astype(np.float32), np.stack(pdms).astype(np.float32)
+    sims, pdms = zip(*(anchor_targets(sample, anchors) for sample in samples), strict=True)
+    return np.stack(sims), np.stack(pdms)
 
 
 @torch.inference_mode()
@@ -76,10 +71,10 @@ def collect_head_inputs(model: WorldDrive, samples: list[DrivingSample]) -> Head
     return HeadInputs(imitation, sims, true_sims, true_pdms)
 
 
-def _pick_pdms(inputs: HeadInputs, sim_logits: torch.Tensor) -> np.ndarray:
+def _picks(inputs: HeadInputs, sim_logits: torch.Tensor) -> np.ndarray:
+    """(B,) index of the anchor with the best S under ``sim_logits`` (imitation as predicted)."""
     score, _ = planner_scores(inputs.imitation_logits, sim_logits)
-    picks = score.argmax(dim=1).numpy()
-    return inputs.true_pdms[np.arange(len(picks)), picks]
+    return score.argmax(dim=1).numpy()
 
 
 def _auc(positive: np.ndarray, predicted: np.ndarray) -> float | None:
@@ -93,21 +88,23 @@ def _auc(positive: np.ndarray, predicted: np.ndarray) -> float | None:
 def diagnose_heads(inputs: HeadInputs) -> dict:
     """The rows and per-head statistics described in the module docstring (PDMS as 0..1 means)."""
     rows_index = np.arange(inputs.true_pdms.shape[0])
+
+    def pdms_of(picks: np.ndarray) -> float:
+        return float(inputs.true_pdms[rows_index, picks].mean())
+
     true = torch.from_numpy(inputs.true_sims)
     true_logits = torch.logit(true.clamp(TRUE_LOGIT_CLAMP, 1 - TRUE_LOGIT_CLAMP))
-    rows = {"planner": float(_pick_pdms(inputs, inputs.sim_logits).mean())}
+    picks = _picks(inputs, inputs.sim_logits)
+    best = inputs.true_pdms.argmax(axis=1)
+    rows = {"planner": pdms_of(picks)}
     for index, key in enumerate(SIM_KEYS):
         mixed = inputs.sim_logits.clone()
         mixed[..., index] = true_logits[..., index]
-        rows[f"truth for {key}"] = float(_pick_pdms(inputs, mixed).mean())
-    rows["truth for all five"] = float(_pick_pdms(inputs, true_logits).mean())
-    imitation_picks = inputs.imitation_logits.argmax(dim=1).numpy()
-    rows["imitation alone"] = float(inputs.true_pdms[rows_index, imitation_picks].mean())
-    rows["best anchor"] = float(inputs.true_pdms.max(axis=1).mean())
+        rows[f"truth for {key}"] = pdms_of(_picks(inputs, mixed))
+    rows["truth for all five"] = pdms_of(_picks(inputs, true_logits))
+    rows["imitation alone"] = pdms_of(inputs.imitation_logits.argmax(dim=1).numpy())
+    rows["best anchor"] = pdms_of(best)
 
-    score, _ = planner_scores(inputs.imitation_logits, inputs.sim_logits)
-    picks = score.argmax(dim=1).numpy()
-    best = inputs.true_pdms.argmax(axis=1)
     predicted = torch.sigmoid(inputs.sim_logits).numpy()
     heads = {}
     for index, key in enumerate(SIM_KEYS):

@@ -80,18 +80,27 @@ def counterfactual_anchor(expert: np.ndarray, anchors: np.ndarray, split_seed: i
     return int(rng.choice(eligible))
 
 
+def anchor_targets(sample, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The PDM scorer on every anchor of one ``DrivingSample``: (N, 5) float32 sub-scores in
+    ``model.planner.SIM_KEYS`` order (the planner's simulation targets) and (N,) float32 PDMS."""
+    from model.evaluation.pdm import PDMScorer
+    from model.planner import SIM_KEYS
+
+    result = PDMScorer().score(anchors.astype(np.float64), sample.scorer_context())
+    sims = np.stack([getattr(result, key) for key in SIM_KEYS], axis=-1)
+    return sims.astype(np.float32), result.pdms.astype(np.float32)
+
+
 def render_sample(
     split: str, index: int, height: int, width: int, anchors: np.ndarray
 ) -> dict[str, np.ndarray]:
     """Every cached array of one sample (generated, rendered and PDM-scored here)."""
     from model.data.generate import make_sample, split_seed
-    from model.evaluation.pdm import PDMScorer
-    from model.planner import SIM_KEYS
 
     sample = make_sample(split, index)
     expert = sample.expert_trajectory.astype(np.float32)
     cf_trajectory = anchors[counterfactual_anchor(expert, anchors, split_seed(split, index))]
-    result = PDMScorer().score(anchors.astype(np.float64), sample.scorer_context())
+    anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
     return {
         "history": sample.history_frames(height, width),
         "future": sample.future_frames(height, width),
@@ -99,8 +108,8 @@ def render_sample(
         "cf_trajectory": cf_trajectory.astype(np.float32),
         "expert": expert,
         "ego": sample.ego_status.to_vector().astype(np.float32),
-        "anchor_sims": np.stack([getattr(result, key) for key in SIM_KEYS], axis=-1).astype(np.float32),
-        "anchor_pdms": result.pdms.astype(np.float32),
+        "anchor_sims": anchor_sims,
+        "anchor_pdms": anchor_pdms,
     }
 
 
