@@ -213,12 +213,13 @@ class WorldDrive(nn.Module):
         now, at the current weights and precision; exactly the eager values). In a multi-threaded
         server they run without holding the GIL (see :mod:`model.plan_graphs`). ``set_autocast`` and
         ``train()`` drop them; other batch sizes run eagerly."""
-        graphs = PlanGraphs(self, "encode_history", "_eager_planner")
+        graphs = PlanGraphs(self, "encode_history", "run_planner")
         height, width = self.planner_image_size
         graphs.trace_batch_sizes(batch_sizes, (NUM_HISTORY_FRAMES, 3, height, width), EGO_STATUS_DIM)
         self.plan_graphs = graphs
 
-    def _eager_planner(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
+    def run_planner(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
+        """The planner over all anchors at the model's precision (the eager step of :meth:`plan`)."""
         with self._autocast():
             return self.planner(adapted, ego_status)
 
@@ -366,7 +367,7 @@ class WorldDrive(nn.Module):
         adapted = graphs.encode(frames) if traced else self.encode_history(frames)
         self._sync()
         encoded = time.perf_counter()
-        planner_out = graphs.plan(adapted, ego_status) if traced else self._eager_planner(adapted, ego_status)
+        planner_out = graphs.plan(adapted, ego_status) if traced else self.run_planner(adapted, ego_status)
         top = select_top_k(planner_out, self.anchors, k)
         self._sync()
         planned = time.perf_counter()

@@ -58,7 +58,7 @@ def planner_logits(
     imitation, sims = [], []
     for start in range(0, len(samples), batch):
         frames, ego = model_inputs(model, samples[start : start + batch])
-        output = model.planner(model.encode_history(frames), ego.to(model.device))
+        output = model.run_planner(model.encode_history(frames), ego.to(model.device))
         imitation.append(output.imitation_logits.float().cpu())
         sims.append(output.sim_logits.float().cpu())
     return torch.cat(imitation), torch.cat(sims)
