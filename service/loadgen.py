@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import io
 import json
+import math
 import time
 import uuid
 from collections.abc import Sequence
@@ -239,6 +240,16 @@ class LevelResult:
         }
 
 
+def arrival_count(rate_rps: float, duration_s: float) -> int:
+    """Requests in a level: ``rate_rps * duration_s``, rounded down, at least 1.
+
+    A relative tolerance of 1e-9 keeps a product that is whole up to float rounding whole: a level
+    sized as ``n / rate`` seconds sends ``n`` requests, not ``n - 1`` (10 / r * r is 9.999... for
+    about 2 % of rates r)."""
+    product = rate_rps * duration_s
+    return max(1, math.floor(product * (1 + 1e-9)))
+
+
 async def run_level(
     url: str, request: bytes, rate_rps: float, duration_s: float, seed: int = 0, keep_bodies: bool = False
 ) -> LevelResult:
@@ -246,7 +257,7 @@ async def run_level(
     parts = urlsplit(url)
     pool = ConnectionPool(parts.hostname or "127.0.0.1", parts.port or 80)
     rng = np.random.default_rng(seed)
-    count = max(1, int(rate_rps * duration_s))
+    count = arrival_count(rate_rps, duration_s)
     gaps = rng.exponential(1.0 / rate_rps, size=count)
     loop = asyncio.get_running_loop()
     start = loop.time() + 0.05

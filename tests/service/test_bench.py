@@ -18,7 +18,7 @@ from service.bench import (
     make_target,
     server_rejections,
 )
-from service.loadgen import LevelResult, Sample
+from service.loadgen import LevelResult, Sample, arrival_count
 
 sys.path.insert(0, str(Path(__file__).parents[1]))  # tests/live_server.py
 
@@ -98,3 +98,11 @@ def test_every_step_runs_against_a_real_server(model):
             assert step["requests"] >= 10 and sum(step["outcomes"].values()) == step["requests"]
             assert step["server_503"]["count"] == step["outcomes"].get("503", 0)
             assert step["server_200"]["count"] == step["outcomes"].get("200", 0)
+
+
+def test_a_level_sized_for_n_requests_sends_n_even_when_the_product_rounds_below():
+    rate = 19.635095590260786
+    assert int(rate * (10 / rate)) == 9  # the float product is 9.999...
+    assert arrival_count(rate, 10 / rate) == 10
+    assert arrival_count(10.0, 0.95) == 9 and arrival_count(10.0, 1.0) == 10  # still rounded down
+    assert arrival_count(0.1, 1.0) == 1  # at least one request
