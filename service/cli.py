@@ -1,9 +1,8 @@
-"""``worlddrive serve`` and ``worlddrive bench plan`` (registered by ``worlddrive.cli``)."""
+"""``worlddrive serve`` (registered by ``worlddrive.cli``)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 
@@ -12,41 +11,6 @@ def register(cli) -> None:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--log-level", default="info")
-
-    bench = cli.add_command(
-        "plan",
-        "open-loop Poisson load on POST /plan: capacity at p99 <= budget, latency at half capacity, "
-        "overload answers, batching on vs off",
-        _bench_plan,
-        group="bench",
-    )
-    bench.add_argument("--url", default=None, help="bench this running server instead of starting servers")
-    bench.add_argument("--modes", default="on,off", help="with no --url: batching modes to start, in order")
-    bench.add_argument(
-        "--budget-ms", type=float, default=53.0, help="the p99 target; started servers get it as their budget"
-    )
-    bench.add_argument("--level-seconds", type=float, default=20.0, help="duration of the half-capacity run")
-    bench.add_argument(
-        "--search-seconds", type=float, default=6.0, help="duration of each capacity-search level"
-    )
-    bench.add_argument("--search-steps", type=int, default=12, help="levels at most, reruns included")
-    bench.add_argument(
-        "--no-confirm-misses",
-        dest="confirm_misses",
-        action="store_false",
-        help="end the ramp at the first missed level instead of running it once more",
-    )
-    bench.add_argument("--overhead-requests", type=int, default=60)
-    bench.add_argument("--k", type=int, default=5)
-    bench.add_argument("--frame-size", default="256x512", help="HxW of the JPEG frames sent")
-    bench.add_argument("--json", default=None, help="also write the report here")
-    bench.add_argument(
-        "--server-env",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="environment of the started servers (repeatable), e.g. WORLDDRIVE_TORCH_THREADS=1",
-    )
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -79,30 +43,4 @@ def _serve(args: argparse.Namespace) -> int:
         timeout_graceful_shutdown=int(settings.drain_timeout_s) or None,
     )
     uvicorn.Server(config).run()
-    return 0
-
-
-def _bench_plan(args: argparse.Namespace) -> int:
-    from service.bench import BenchOptions, run
-
-    height, width = (int(v) for v in args.frame_size.lower().split("x"))
-    options = BenchOptions(
-        budget_ms=args.budget_ms,
-        search_level_s=args.search_seconds,
-        level_s=args.level_seconds,
-        search_steps=args.search_steps,
-        confirm_misses=args.confirm_misses,
-        overhead_requests=args.overhead_requests,
-        k=args.k,
-        frame_height=height,
-        frame_width=width,
-    )
-    modes = [mode.strip() for mode in args.modes.split(",") if mode.strip()]
-    server_env = dict(item.split("=", 1) for item in args.server_env)
-    report = run(args.url, modes, options, server_env=server_env)
-    text = json.dumps(report, indent=1)
-    print(text)
-    if args.json:
-        with open(args.json, "w") as handle:
-            handle.write(text)
     return 0

@@ -1,5 +1,4 @@
-"""``worlddrive worker`` (a standalone simulation worker), ``worlddrive bench simulate`` (batched vs
-sequential throughput) and ``worlddrive bench simulate-faults`` (kill -9 trials).
+"""``worlddrive worker``: a standalone simulation worker.
 
 Options default to the service's ``WORLDDRIVE_*`` settings (service/settings.py), so a worker started
 beside ``worlddrive serve`` uses the same queue, model and policy. Heavy imports live in the handlers.
@@ -34,37 +33,6 @@ def register(cli) -> None:
     worker.add_argument(
         "--exit-with-parent", action="store_true", help="stop as on SIGTERM when the parent process dies"
     )
-
-    bench = cli.add_command(
-        "simulate",
-        "simulation jobs per minute, batched vs sequential, and time per denoising step",
-        _bench,
-        group="bench",
-    )
-    bench.add_argument("--preset", default=None, help="model preset (default: cpu; paper on CUDA)")
-    bench.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    bench.add_argument("--jobs", type=int, default=8, help="jobs per round")
-    bench.add_argument("--batch", type=int, default=4, help="batch size of the batched rounds")
-    bench.add_argument("--steps", type=int, default=None, help="denoising steps (default: the preset's)")
-    bench.add_argument("--rounds", type=int, default=2, help="alternating sequential/batched rounds")
-    bench.add_argument("--threads", type=int, default=2, help="torch threads")
-    bench.add_argument("--backend", choices=("sqlite", "redis"), default="sqlite")
-    bench.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
-    bench.add_argument("--json", dest="json_path", help="also write the results here")
-
-    faults = cli.add_command(
-        "simulate-faults",
-        "kill -9 trials: workers are killed mid-job; every job must finish exactly once",
-        _faults,
-        group="bench",
-    )
-    faults.add_argument("--trials", type=int, default=20)
-    faults.add_argument("--backend", choices=("sqlite", "redis", "both"), default="both")
-    faults.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
-    faults.add_argument("--jobs-per-trial", type=int, default=3)
-    faults.add_argument("--steps", type=int, default=60, help="denoising steps per job (long enough to kill)")
-    faults.add_argument("--lease-s", type=float, default=2.0)
-    faults.add_argument("--json", dest="json_path", help="also write the results here")
 
 
 def _queue_arguments(parser: argparse.ArgumentParser) -> None:
@@ -158,15 +126,3 @@ def _stop_when_orphaned(worker) -> None:
             time.sleep(1.0)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from worker.bench import run_simulate_bench
-
-    return run_simulate_bench(args)
-
-
-def _faults(args: argparse.Namespace) -> int:
-    from worker.faults import run_fault_trials
-
-    return run_fault_trials(args)

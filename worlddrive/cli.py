@@ -15,13 +15,13 @@ from collections.abc import Callable, Sequence
 
 # Modules that add sub-commands, in the order they appear in --help.
 COMMAND_MODULES: tuple[str, ...] = (
-    "model.bench",  # bench model
     "model.evaluation.cli",  # eval baselines
     "model.training.cli",  # train vae|world-model|planner|rewarder|all, eval plan|world-model
-    "service.cli",  # serve, bench plan
-    "worker.cli",  # worker, bench simulate
-    "service.loadtest.cli",  # loadtest
+    "service.cli",  # serve
+    "worker.cli",  # worker
 )
+# Benchmarks and load tests: in a source checkout, not in the service image (which omits tools/).
+TOOLS_MODULE = "tools.cli"  # bench model|plan|simulate|simulate-faults, loadtest
 
 # Command groups: `worlddrive <group> <command>`.
 GROUPS: dict[str, str] = {
@@ -73,14 +73,14 @@ def build_cli() -> CommandLine:
     """Build the parser with every available module's commands."""
     cli = CommandLine()
     for module_name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as error:
-            # A part that is not built yet simply adds no commands; a broken import inside it is an error.
-            if error.name is not None and module_name.startswith(error.name):
-                continue
-            raise
-        module.register(cli)
+        importlib.import_module(module_name).register(cli)
+    try:
+        tools = importlib.import_module(TOOLS_MODULE)
+    except ModuleNotFoundError as error:
+        if error.name is None or not TOOLS_MODULE.startswith(error.name):
+            raise  # a broken import inside the tools is an error, not a missing package
+    else:
+        tools.register(cli)
     return cli
 
 

@@ -11,7 +11,7 @@ import httpx
 import uvicorn
 from service_testkit import form, frame_files, make_client
 
-from service.loadgen import http_request
+from tools.loadtest.loadgen import http_request
 
 
 def raw_plan_request(base: str) -> bytes:

@@ -14,8 +14,8 @@ from fastapi.testclient import TestClient
 from service_testkit import image_bytes, settings_for_tests
 
 from service.app import create_app
+from tools.testkit import delete_prefix, redis_test_url, unique_prefix
 from worker.jobs import JobStatus
-from worker.testing import delete_prefix, redis_test_url, unique_prefix
 from worker.video import encode_mp4
 
 TRAJECTORY = [[2.0 * (i + 1), 0.1 * i, 0.01 * i] for i in range(8)]

@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from service_testkit import image_bytes, settings_for_tests
 
 from service.app import create_app
-from worker.testing import delete_prefix, redis_test_url, unique_prefix
+from tools.testkit import delete_prefix, redis_test_url, unique_prefix
 from worker.video import decode_mp4
 
 TRAJECTORY = json.dumps([[1.5 * (i + 1), 0.0, 0.0] for i in range(8)])

@@ -107,7 +107,11 @@ def test_copy_from_names_a_defined_earlier_stage_and_the_checkpoint_is_shipped()
     assert len(seen) >= 2, "a multi-stage build"
 
 
-def test_every_package_and_the_readme_are_copied_into_the_build() -> None:
+# Benchmarks and load tests: a source checkout's, not the image's (``worlddrive.cli`` runs without them).
+NOT_IN_IMAGE = {"tools"}
+
+
+def test_every_runtime_package_and_the_readme_are_copied_into_the_build() -> None:
     copied = {
         source.rstrip("/")
         for stage in stages()
@@ -118,7 +122,11 @@ def test_every_package_and_the_readme_are_copied_into_the_build() -> None:
     project = pyproject()
     packages = project["tool"]["setuptools"]["packages"]["find"]["include"]
     for pattern in packages:
-        assert pattern.rstrip("*") in copied, f"package {pattern} is not copied into the image"
+        package = pattern.rstrip("*")
+        if package in NOT_IN_IMAGE:
+            assert package not in copied, f"{package}/ is not needed to serve; keep it out of the image"
+        else:
+            assert package in copied, f"package {pattern} is not copied into the image"
     assert project["project"]["readme"] in copied and "pyproject.toml" in copied
 
 

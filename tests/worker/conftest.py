@@ -6,10 +6,10 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from tools.testkit import delete_prefix, redis_test_url, unique_prefix
 from worker.queue import JobQueue, QueueConfig
 from worker.redis_queue import RedisJobQueue
 from worker.sqlite_queue import SQLiteJobQueue
-from worker.testing import delete_prefix, redis_test_url, unique_prefix
 
 QueueFactory = Callable[..., JobQueue]
 

@@ -8,10 +8,10 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pytest
 
+from tools.testkit import sample_input
 from worker.jobs import ErrorCode, JobSpec, JobStatus, SimulationInput
 from worker.loop import SimulationWorker, WorkerOptions
 from worker.queue import JobQueue
-from worker.testing import sample_input
 from worker.video import decode_mp4
 
 SPEC = JobSpec(preset="cpu", height=16, width=24, steps=5, seed=0, fps=2.0)

@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from worker.faults import campaign_passed, run_campaign
+from tools.bench.faults import campaign_passed, run_campaign
+from tools.testkit import redis_test_url, sample_input
 from worker.jobs import JobSpec, JobStatus
 from worker.loop import SimulationWorker, WorkerOptions
 from worker.runner import ModelRunner
-from worker.testing import redis_test_url, sample_input
 from worker.video import decode_mp4
 
 
@@ -69,9 +69,9 @@ def test_kill_9_mid_job_then_the_job_is_reclaimed_and_finishes(backend: str) -> 
 def test_sigterm_releases_a_batch_that_cannot_finish_in_time(backend: str, tmp_path) -> None:
     import signal
 
-    from worker.faults import WorkerPool
+    from tools.bench.faults import WorkerPool
+    from tools.testkit import delete_prefix, unique_prefix
     from worker.queue import open_queue
-    from worker.testing import delete_prefix, unique_prefix
 
     prefix = unique_prefix()
     url = redis_test_url() if backend == "redis" else f"sqlite:///{tmp_path / 'jobs.db'}"

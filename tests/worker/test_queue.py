@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
+from tools.testkit import sample_input
 from worker.jobs import ErrorCode, JobSpec, JobStatus
 from worker.queue import IdempotencyConflictError, JobQueue, QueueUnavailableError, open_queue
 from worker.redis_queue import RedisJobQueue
-from worker.testing import sample_input
 
 SPEC = JobSpec(preset="cpu", height=16, width=24, steps=4, seed=0, fps=2.0)
 

@@ -15,6 +15,7 @@ Prints one table per step and, at the end, the whole result as JSON.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import json
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from service.loadgen import (
+from tools.loadtest.loadgen import (
     LevelResult,
     example_frames,
     http_request,
@@ -403,3 +404,65 @@ def _print_summary(report: dict[str, Any]) -> None:
     print("*** fraction of the level's 200s the server answered within the budget (handler entry to answer)")
     if "capacity_ratio_on_vs_off" in report:
         print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")
+
+
+def register(cli: Any) -> None:
+    """Add ``worlddrive bench plan``."""
+    bench = cli.add_command(
+        "plan",
+        "open-loop Poisson load on POST /plan: capacity at p99 <= budget, latency at half capacity, "
+        "overload answers, batching on vs off",
+        _bench_plan,
+        group="bench",
+    )
+    bench.add_argument("--url", default=None, help="bench this running server instead of starting servers")
+    bench.add_argument("--modes", default="on,off", help="with no --url: batching modes to start, in order")
+    bench.add_argument(
+        "--budget-ms", type=float, default=53.0, help="the p99 target; started servers get it as their budget"
+    )
+    bench.add_argument("--level-seconds", type=float, default=20.0, help="duration of the half-capacity run")
+    bench.add_argument(
+        "--search-seconds", type=float, default=6.0, help="duration of each capacity-search level"
+    )
+    bench.add_argument("--search-steps", type=int, default=12, help="levels at most, reruns included")
+    bench.add_argument(
+        "--no-confirm-misses",
+        dest="confirm_misses",
+        action="store_false",
+        help="end the ramp at the first missed level instead of running it once more",
+    )
+    bench.add_argument("--overhead-requests", type=int, default=60)
+    bench.add_argument("--k", type=int, default=5)
+    bench.add_argument("--frame-size", default="256x512", help="HxW of the JPEG frames sent")
+    bench.add_argument("--json", default=None, help="also write the report here")
+    bench.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="environment of the started servers (repeatable), e.g. WORLDDRIVE_TORCH_THREADS=1",
+    )
+
+
+def _bench_plan(args: argparse.Namespace) -> int:
+    height, width = (int(v) for v in args.frame_size.lower().split("x"))
+    options = BenchOptions(
+        budget_ms=args.budget_ms,
+        search_level_s=args.search_seconds,
+        level_s=args.level_seconds,
+        search_steps=args.search_steps,
+        confirm_misses=args.confirm_misses,
+        overhead_requests=args.overhead_requests,
+        k=args.k,
+        frame_height=height,
+        frame_width=width,
+    )
+    modes = [mode.strip() for mode in args.modes.split(",") if mode.strip()]
+    server_env = dict(item.split("=", 1) for item in args.server_env)
+    report = run(args.url, modes, options, server_env=server_env)
+    text = json.dumps(report, indent=1)
+    print(text)
+    if args.json:
+        with open(args.json, "w") as handle:
+            handle.write(text)
+    return 0

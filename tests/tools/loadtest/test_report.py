@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from service.loadtest.histogram import LatencyHistogram
-from service.loadtest.report import format_jobs_table, format_table, plot_sweep
-from service.loadtest.runner import EndpointStats, JobStats, LevelResult, LoadSpec
+from tools.loadtest.histogram import LatencyHistogram
+from tools.loadtest.report import format_jobs_table, format_table, plot_sweep
+from tools.loadtest.runner import EndpointStats, JobStats, LevelResult, LoadSpec
 
 
 def level(plan_rate: float, ok: int, shed: int) -> dict:

@@ -14,7 +14,7 @@ import platform
 import sys
 from pathlib import Path
 
-from service.loadtest.arrivals import ARRIVAL_PROCESSES
+from tools.loadtest.arrivals import ARRIVAL_PROCESSES
 
 
 def _rates(text: str) -> list[float]:
@@ -65,10 +65,10 @@ def register(cli) -> None:
 
 
 def run_loadtest(args: argparse.Namespace) -> int:
-    from service.loadgen import wait_ready
-    from service.loadtest.report import format_jobs_table, format_table, plot_sweep, write_json
-    from service.loadtest.runner import LoadSpec, MixedLoad
-    from service.loadtest.workload import benchmark_workload
+    from tools.loadtest.loadgen import wait_ready
+    from tools.loadtest.report import format_jobs_table, format_table, plot_sweep, write_json
+    from tools.loadtest.runner import LoadSpec, MixedLoad
+    from tools.loadtest.workload import benchmark_workload
 
     plan_rates = args.sweep or [args.plan_rate]
     if args.duration <= 0 or args.scenes < 1:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.loadtest.histogram import LatencyHistogram
+from tools.loadtest.histogram import LatencyHistogram
 
 
 @pytest.mark.parametrize("q", [1.0, 50.0, 90.0, 99.0, 99.9])

@@ -14,8 +14,8 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from live_server import live_server
 
-from service.loadtest.runner import LoadSpec, MixedLoad, outcome_of
-from service.loadtest.workload import EncodedRequest, Workload
+from tools.loadtest.runner import LoadSpec, MixedLoad, outcome_of
+from tools.loadtest.workload import EncodedRequest, Workload
 
 TINY = Workload(
     plan=(EncodedRequest(b"{}", "application/json", "scripted"),),

@@ -11,16 +11,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from tools.testkit import sample_input
 from worker.jobs import JobSpec, JobStatus
 from worker.loop import BatchReport, SimulationWorker, WorkerOptions
 from worker.queue import JobQueue, QueueConfig
-from worker.testing import sample_input
 
 
 def _open(args: argparse.Namespace, directory: Path) -> tuple[JobQueue, str | None]:
     if args.backend == "redis":
+        from tools.testkit import unique_prefix
         from worker.redis_queue import RedisJobQueue
-        from worker.testing import unique_prefix
 
         prefix = unique_prefix()
         return RedisJobQueue(args.redis_url, QueueConfig(), prefix=prefix), prefix
@@ -79,7 +79,7 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
         finally:
             queue.close()
             if prefix is not None:
-                from worker.testing import delete_prefix
+                from tools.testkit import delete_prefix
 
                 delete_prefix(args.redis_url, prefix)
 
@@ -136,3 +136,23 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def register(cli) -> None:
+    """Add ``worlddrive bench simulate``."""
+    bench = cli.add_command(
+        "simulate",
+        "simulation jobs per minute, batched vs sequential, and time per denoising step",
+        run_simulate_bench,
+        group="bench",
+    )
+    bench.add_argument("--preset", default=None, help="model preset (default: cpu; paper on CUDA)")
+    bench.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    bench.add_argument("--jobs", type=int, default=8, help="jobs per round")
+    bench.add_argument("--batch", type=int, default=4, help="batch size of the batched rounds")
+    bench.add_argument("--steps", type=int, default=None, help="denoising steps (default: the preset's)")
+    bench.add_argument("--rounds", type=int, default=2, help="alternating sequential/batched rounds")
+    bench.add_argument("--threads", type=int, default=2, help="torch threads")
+    bench.add_argument("--backend", choices=("sqlite", "redis"), default="sqlite")
+    bench.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
+    bench.add_argument("--json", dest="json_path", help="also write the results here")

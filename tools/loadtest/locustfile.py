@@ -20,7 +20,7 @@ import time
 
 from locust import HttpUser, between, constant_throughput, task
 
-from service.loadtest.workload import benchmark_workload
+from tools.loadtest.workload import benchmark_workload
 
 TERMINAL = {"succeeded", "failed", "canceled", "expired"}
 _steps = os.environ.get("WORLDDRIVE_LOCUST_STEPS")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-LOCUSTFILE = Path(__file__).parents[2] / "service" / "loadtest" / "locustfile.py"
+LOCUSTFILE = Path(__file__).parents[3] / "tools" / "loadtest" / "locustfile.py"
 
 
 def test_locustfile_compiles_and_defines_both_users() -> None:

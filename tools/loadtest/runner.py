@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
-from service.loadtest.arrivals import ArrivalProcess, arrival_offsets
-from service.loadtest.histogram import LatencyHistogram
-from service.loadtest.workload import Workload
+from tools.loadtest.arrivals import ArrivalProcess, arrival_offsets
+from tools.loadtest.histogram import LatencyHistogram
+from tools.loadtest.workload import Workload
 
 TERMINAL_JOB_STATES = frozenset({"succeeded", "failed", "canceled", "expired"})
 GENERATOR_LAG_WARNING_S = 0.010  # a p99 send lag above this: the generator, not the server, is slow

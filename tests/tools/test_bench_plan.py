@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from service_testkit import make_client
 
-from service.bench import (
+from tools.bench.plan import (
     BenchOptions,
     CapacitySearch,
     bench_targets,
@@ -18,7 +18,7 @@ from service.bench import (
     make_target,
     server_rejections,
 )
-from service.loadgen import LevelResult, Sample, arrival_count
+from tools.loadtest.loadgen import LevelResult, Sample, arrival_count
 
 sys.path.insert(0, str(Path(__file__).parents[1]))  # tests/live_server.py
 

@@ -22,9 +22,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tools.testkit import delete_prefix, sample_input, unique_prefix
 from worker.jobs import JobSpec, JobStatus
 from worker.queue import JobQueue, QueueConfig, open_queue
-from worker.testing import delete_prefix, sample_input, unique_prefix
 from worker.video import decode_mp4
 
 COMPLETION_LOG = re.compile(r"job (sim_[A-Za-z0-9_-]+) succeeded")
@@ -222,3 +222,20 @@ def run_fault_trials(args: argparse.Namespace) -> int:
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(results, indent=2))
     return 0 if all(campaign_passed(result) for result in results) else 1
+
+
+def register(cli) -> None:
+    """Add ``worlddrive bench simulate-faults``."""
+    faults = cli.add_command(
+        "simulate-faults",
+        "kill -9 trials: workers are killed mid-job; every job must finish exactly once",
+        run_fault_trials,
+        group="bench",
+    )
+    faults.add_argument("--trials", type=int, default=20)
+    faults.add_argument("--backend", choices=("sqlite", "redis", "both"), default="both")
+    faults.add_argument("--redis-url", default="redis://127.0.0.1:6379/15")
+    faults.add_argument("--jobs-per-trial", type=int, default=3)
+    faults.add_argument("--steps", type=int, default=60, help="denoising steps per job (long enough to kill)")
+    faults.add_argument("--lease-s", type=float, default=2.0)
+    faults.add_argument("--json", dest="json_path", help="also write the results here")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.loadtest.arrivals import arrival_offsets
+from tools.loadtest.arrivals import arrival_offsets
 
 
 def test_constant_arrivals_are_evenly_spaced_within_the_duration() -> None:

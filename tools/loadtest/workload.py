@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from service.loadgen import multipart_body, multipart_plan_body
+from tools.loadtest.loadgen import multipart_body, multipart_plan_body
 
 DEFAULT_SPLIT = "test"
 

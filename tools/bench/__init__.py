@@ -1,0 +1,1 @@
+"""``worlddrive bench``: latency and throughput of the model, ``/plan`` and the simulation worker."""
