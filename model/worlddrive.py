@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from model.adapter import VisualAdapter
+from model.checkpoint import matched_state, read_checkpoint, write_checkpoint
 from model.plan_graphs import PlanGraphs
 from model.planner import MultiModalPlanner, PlannerOutput, select_top_k
 from model.presets import WorldDriveConfig, get_config
@@ -124,6 +125,7 @@ class WorldDrive(nn.Module):
         self.vae_bf16 = False  # runtime precision knobs, see set_autocast
         self.network_bf16 = False
         self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
+        self.release: dict[str, object] = {}  # name, version, commit of a loaded checkpoint
         self.vae.requires_grad_(False)
         self.eval()
 
@@ -179,16 +181,24 @@ class WorldDrive(nn.Module):
     def from_pretrained(
         cls, path: str | Path, preset: str | None = None, device: str | torch.device = "cpu"
     ) -> WorldDrive:
-        """Load a checkpoint directory written by :meth:`save_pretrained` (see :mod:`model.checkpoint`)."""
-        from model.checkpoint import load_checkpoint
+        """Load a checkpoint directory written by :meth:`save_pretrained` (files: :mod:`model.checkpoint`),
+        strictly: a preset other than ``preset``, or a missing, extra or mis-shaped tensor, is a
+        ``CheckpointError`` naming it."""
+        files = read_checkpoint(path, expected_preset=preset)
+        model = cls(files.config, files.vocabulary)
+        model.load_state_dict(matched_state(files, model.state_dict()), strict=True)
+        model.release = files.release
+        model.planner.clear_query_cache()
+        model.rewarder.clear_query_cache()
+        model.vae.clear_padding_cache()
+        model.to(device)
+        model.set_autocast(*default_precision(files.config.preset, torch.device(device)))
+        return model
 
-        return load_checkpoint(path, expected_preset=preset, device=device)
-
-    def save_pretrained(self, path: str | Path) -> None:
-        """Write config.json, model.safetensors and vocabulary.json into ``path``."""
-        from model.checkpoint import save_checkpoint
-
-        save_checkpoint(self, path)
+    def save_pretrained(self, path: str | Path, *, version: str | None = None) -> None:
+        """Write config.json (with a release record: name, ``version``, source commit, date),
+        model.safetensors and vocabulary.json into ``path``."""
+        write_checkpoint(path, self.config, self.state_dict(), self.vocabulary, version=version)
 
     def set_autocast(self, vae: bool, networks: bool | None = None) -> None:
         """bf16 autocast for the VAE, and for the networks (adapter, planner, rewarder, DiT).
@@ -397,15 +407,6 @@ class WorldDrive(nn.Module):
         with self._autocast():
             tokens = self.planner.trajectory_encoder.encode_candidates(anchors, offsets)
             return self.rewarder(planner_out.visual_tokens, tokens).rewards
-
-    def warmup(self, batch_sizes: Iterable[int]) -> None:
-        """Run ``plan`` on zeros once per batch size (twice: allocator and caches settle)."""
-        height, width = self.planner_image_size
-        for batch in batch_sizes:
-            frames = torch.zeros(batch, NUM_HISTORY_FRAMES, 3, height, width)
-            ego = torch.zeros(batch, EGO_STATUS_DIM)
-            for _ in range(2):
-                self.plan(frames, ego, k=self.config.topk)
 
     # ----------------------------------------------------------------------------- simulate
     def trajectory_tokens(self, trajectories: torch.Tensor) -> torch.Tensor:

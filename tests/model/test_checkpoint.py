@@ -1,10 +1,11 @@
+import datetime as dt
 import json
 
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from model.checkpoint import CheckpointError
+from model.checkpoint import CheckpointError, source_commit
 from model.vocabulary import TrajectoryVocabulary, synthesize_kinematic_trajectories
 from model.worlddrive import WorldDrive
 
@@ -39,6 +40,15 @@ def test_round_trip_reproduces_plan_and_vocabulary(saved):
     torch.testing.assert_close(a.rewards, b.rewards, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(a.trajectories, b.trajectories, atol=1e-4, rtol=1e-4)
     assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors", "vocabulary.json"]
+
+
+def test_the_release_record_names_the_checkpoint_and_its_source(tmp_path):
+    model = WorldDrive.from_preset("cpu", seed=5)
+    model.save_pretrained(tmp_path / "worlddrive-test", version="9.9.9")
+    release = WorldDrive.from_pretrained(tmp_path / "worlddrive-test").release
+    assert release["name"] == "worlddrive-test" and release["version"] == "9.9.9"
+    assert release["commit"] == source_commit()  # this source tree's commit (None outside git)
+    assert release["saved"] == dt.date.today().isoformat()
 
 
 def test_mismatched_preset_is_named(saved):

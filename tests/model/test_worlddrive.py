@@ -158,10 +158,6 @@ def test_from_preset_is_seeded():
     assert first.max_plan_batch >= 1 and first.default_simulation_steps >= 1
 
 
-def test_warmup_runs(cpu_model):
-    cpu_model.warmup([1, 2])
-
-
 def test_cached_constant_query_blocks_equal_the_uncached_path(cpu_model, plan_inputs):
     frames, ego = plan_inputs
     with torch.no_grad():
