@@ -11,33 +11,18 @@ import json
 import sys
 
 from model.evaluation.cli import add_scoring_arguments
+from model.training.schedule import PHASE_HELP, PHASES, phase_defaults
 
 DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
-# (steps, batch per replica, peak LR) per phase: the shipped checkpoint's schedules in one run each
-# (README, Training: its VAE ran as 300 + 900 + 1500 steps with warm restarts, its world model as
-# 3000 + 1500 + 3000 + 4500, its planner as 4500 + 4500). Also the defaults of
-# ``model.training.curriculum.CurriculumPlan``.
-PHASE_DEFAULTS = {
-    "vae": (2700, 2, 1e-3),
-    "world-model": (12000, 16, 1e-3),
-    "planner": (9000, 16, 1e-3),
-    "rewarder": (1200, 16, 1e-3),
-}
-PHASE_HELP = {
-    "vae": "phase 0 (cpu preset): fit the small causal VAE on procedural frames, then freeze it",
-    "world-model": "phase 1: TA-DWM diffusion loss on history latents + expert/counterfactual trajectories",
-    "planner": "phase 2: planner with L_plan and PDM targets for all anchors, on inherited frozen encoders",
-    "rewarder": "phase 3: Future-aware Rewarder (Bradley-Terry on true PDMS + L_align to the frozen TA-DiT)",
-}
-
 
 def register(cli) -> None:
+    defaults = phase_defaults()
     for phase, help_text in PHASE_HELP.items():
         parser = cli.add_command(phase, help_text, _train_phase(phase), group="train")
         _add_common(parser)
-        steps, batch, lr = PHASE_DEFAULTS[phase]
+        steps, batch, lr = defaults[phase]
         parser.add_argument("--init", default=None, help="checkpoint directory to start from")
         parser.add_argument("--out", required=True, help="checkpoint directory to write")
         parser.add_argument(
@@ -62,11 +47,11 @@ def register(cli) -> None:
     everything.add_argument(
         "--run-root", default=DEFAULT_RUN_ROOT, help=f"phase run dirs (default {DEFAULT_RUN_ROOT})"
     )
-    for phase, (steps, batch, _) in PHASE_DEFAULTS.items():
+    for phase, (steps, batch, _) in defaults.items():
         flag = phase.replace("-", "_")
         everything.add_argument(f"--{phase}-steps", dest=f"{flag}_steps", type=_positive, default=steps)
         everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
-    for phase in ("vae", "world-model", "planner", "rewarder"):
+    for phase in PHASES:
         _add_phase_knobs(everything, phase, curriculum=True)
     everything.add_argument(
         "--planner-warmup-steps", type=int, default=50, help="planner LR warm-up (default 50)"
@@ -295,12 +280,13 @@ def _train_all(args: argparse.Namespace) -> int:
     from model.training.distributed import is_main_process
 
     set_threads(args.threads)
+    lr = {phase: schedule.lr for phase, schedule in phase_defaults().items()}
     plan = CurriculumPlan(
-        vae=(args.vae_steps, args.vae_batch, PHASE_DEFAULTS["vae"][2]),
-        world_model=(args.world_model_steps, args.world_model_batch, PHASE_DEFAULTS["world-model"][2]),
-        planner=(args.planner_steps, args.planner_batch, PHASE_DEFAULTS["planner"][2]),
+        vae=(args.vae_steps, args.vae_batch, lr["vae"]),
+        world_model=(args.world_model_steps, args.world_model_batch, lr["world-model"]),
+        planner=(args.planner_steps, args.planner_batch, lr["planner"]),
         planner_warmup=args.planner_warmup_steps,
-        rewarder=(args.rewarder_steps, args.rewarder_batch, PHASE_DEFAULTS["rewarder"][2]),
+        rewarder=(args.rewarder_steps, args.rewarder_batch, lr["rewarder"]),
     )
     base = _options(args, out=args.out, run_dir=args.run_root)
     results = run_curriculum(base, plan, args.out, args.run_root)

@@ -18,11 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.training.cli import PHASE_DEFAULTS  # torch-free: the CLI imports this module lazily
 from model.training.distributed import DistributedContext, barrier, setup, teardown
+from model.training.schedule import PHASES, phase_defaults
 from model.training.trainer import TrainConfig, train
-
-PHASES = ("vae", "world-model", "planner", "rewarder")
 
 
 @dataclass(frozen=True)
@@ -252,15 +250,18 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
         teardown(context)
 
 
+_DEFAULTS = phase_defaults()
+
+
 @dataclass(frozen=True)
 class CurriculumPlan:
-    """Per-phase step counts, batch sizes and learning rates of ``train all``; the defaults are the
-    one table of per-phase defaults, ``model.training.cli.PHASE_DEFAULTS``."""
+    """Per-phase (steps, batch size, learning rate) of ``train all``; the defaults are the one table
+    of per-phase defaults, :func:`model.training.schedule.phase_defaults`, which the CLI shows too."""
 
-    vae: tuple[int, int, float] = PHASE_DEFAULTS["vae"]
-    world_model: tuple[int, int, float] = PHASE_DEFAULTS["world-model"]
-    planner: tuple[int, int, float] = PHASE_DEFAULTS["planner"]
-    rewarder: tuple[int, int, float] = PHASE_DEFAULTS["rewarder"]
+    vae: tuple[int, int, float] = _DEFAULTS["vae"]
+    world_model: tuple[int, int, float] = _DEFAULTS["world-model"]
+    planner: tuple[int, int, float] = _DEFAULTS["planner"]
+    rewarder: tuple[int, int, float] = _DEFAULTS["rewarder"]
     planner_warmup: int = 50  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
 
 
