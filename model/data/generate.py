@@ -12,7 +12,9 @@ violation from (e.g. oncoming traffic across a left turn) are removed, and a lay
 leaves the drivable area is redrawn, so the expert is near-perfect by construction.
 
 The driving command follows OpenScene's rule (target 20 m ahead along the route centreline in the
-frame of the centreline's nearest pose: y >= 2 m left, y <= -2 m right, else straight).
+frame of the centreline's nearest pose: y >= 2 m left, y <= -2 m right, else straight). The steps
+this split shares with the hard split (traffic, simulation runs, agent tracks, command, reference)
+are the public helpers of ``model.data.scene_builder``.
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ from model.data.agents import (
     T0_INDEX,
     TIMELINE_START_S,
     TIMELINE_STEPS,
-    AgentTracks,
     IDMParams,
     PathRun,
     Vehicle,
@@ -39,11 +40,18 @@ from model.data.geometry import (
     box_corners,
     convex_overlap,
     poses_to_local,
-    rotation,
-    to_local,
 )
+from model.data.hard import make_hard_sample
 from model.data.roads import BuiltRoads, build_intersection, build_straight_or_curve
 from model.data.sample import POSE_TIMES_S, DrivingSample
+from model.data.scene_builder import (
+    WARMUP_S,
+    agent_tracks,
+    driving_command,
+    populate_traffic,
+    reference_proposals,
+    run_to_poses,
+)
 from model.evaluation.pdm import (
     EGO_FRONT_M,
     EGO_LENGTH_M,
@@ -59,26 +67,6 @@ SPLITS = ("train", "val", "test")
 SPLIT_SEED_BASE = {"train": 0, "val": 10_000_000, "test": 20_000_000, "hard": 30_000_000}
 SPLIT_CAPACITY = 10_000_000  # indices per split
 MAX_ATTEMPTS = 8
-COMMAND_LOOKAHEAD_M = 20.0
-COMMAND_LATERAL_M = 2.0
-REFERENCE_SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
-WARMUP_S = 4.0
-
-CAR_COLORS = np.array(
-    [
-        [200, 30, 35],
-        [30, 60, 160],
-        [230, 230, 230],
-        [25, 25, 28],
-        [150, 150, 155],
-        [20, 120, 70],
-        [210, 170, 30],
-        [120, 40, 110],
-        [90, 60, 40],
-        [60, 150, 200],
-    ],
-    dtype=np.float64,
-)
 
 
 def split_seed(split: str, index: int) -> int:
@@ -88,60 +76,6 @@ def split_seed(split: str, index: int) -> int:
     if not 0 <= index < SPLIT_CAPACITY:
         raise ValueError(f"index must be in [0, {SPLIT_CAPACITY}), got {index}")
     return SPLIT_SEED_BASE[split] + int(index)
-
-
-def driving_command(route: np.ndarray, position: np.ndarray) -> str:
-    """OpenScene's command from a route centreline (P, 2) and the ego position (2,)."""
-    path = Path(route)
-    if path.length < 1.0:
-        return "unknown"
-    s, _ = path.project(position[None])
-    here = path.poses(s)[0]
-    target = path.poses(s + COMMAND_LOOKAHEAD_M)[0]
-    lateral = to_local(target[:2], here)[1]
-    if lateral >= COMMAND_LATERAL_M:
-        return "left"
-    if lateral <= -COMMAND_LATERAL_M:
-        return "right"
-    return "straight"
-
-
-# ---------------------------------------------------------------------------------------------
-
-
-class _Traffic:
-    """Agents collected per path before simulation."""
-
-    def __init__(self) -> None:
-        self.by_path: dict[str, list[Vehicle]] = {}
-        self.meta: dict[str, dict] = {}
-
-    def add(self, path_id: str, vehicle: Vehicle, kind: str, size, color) -> None:
-        self.by_path.setdefault(path_id, []).append(vehicle)
-        self.meta[vehicle.name] = {
-            "path": path_id,
-            "kind": kind,
-            "size": np.asarray(size, float),
-            "color": color,
-        }
-
-    def free(self, path_id: str, s: float, length: float, margin: float = 6.0) -> bool:
-        for other in self.by_path.get(path_id, []):
-            other_length = other.front + other.rear
-            if abs(other.s0 - s) < (length + other_length) / 2 + margin:
-                return False
-        return True
-
-
-def _vehicle_size(rng: np.random.Generator) -> np.ndarray:
-    if rng.random() < 0.1:
-        return np.array([rng.uniform(7.5, 10.0), rng.uniform(2.4, 2.6), rng.uniform(2.8, 3.4)])
-    return np.array([rng.uniform(4.2, 5.2), rng.uniform(1.75, 2.05), rng.uniform(1.45, 1.9)])
-
-
-def _color(rng: np.random.Generator) -> np.ndarray:
-    base = CAR_COLORS[rng.integers(len(CAR_COLORS))]
-    return np.clip(base + rng.normal(0, 8, 3), 0, 255)
 
 
 def _ego_placement(rng: np.random.Generator, built: BuiltRoads, route: Path) -> float:
@@ -158,178 +92,6 @@ def _ego_placement(rng: np.random.Generator, built: BuiltRoads, route: Path) -> 
     if kind == "intersection_straight":
         return float(s_box[0] - rng.uniform(-8.0, 40.0))
     return float(s_box[0] - rng.uniform(-8.0, 16.0))
-
-
-def _populate(
-    rng: np.random.Generator, built: BuiltRoads, route: Path, s_ego0: float, v_ego0: float, cruise: float
-) -> _Traffic:
-    traffic = _Traffic()
-    road_map = built.road_map
-    ego_point = route.poses(s_ego0)[None, :2]
-    counter = iter(range(1000))
-
-    def name() -> str:
-        return f"agent_{next(counter)}"
-
-    # Lead vehicles in the ego lane (on the route path: they turn where the ego turns).
-    if rng.random() < 0.7:
-        size = _vehicle_size(rng)
-        gap = rng.uniform(max(6.0, 1.2 * v_ego0), 45.0)
-        s0 = s_ego0 + EGO_FRONT_M + gap + size[0] / 2
-        mode = rng.choice(["cruise", "brake", "stopped"], p=[0.45, 0.35, 0.2])
-        speed = 0.0 if mode == "stopped" else rng.uniform(0.3, 1.0) * max(cruise, 4.0)
-        vehicle = Vehicle(
-            name(),
-            s0,
-            speed,
-            desired_speed=max(speed, 2.0) if mode != "stopped" else 0.0,
-            front=size[0] / 2,
-            rear=size[0] / 2,
-            behaviour="stopped" if mode == "stopped" else ("brake" if mode == "brake" else "idm"),
-            brake_time_s=rng.uniform(-1.5, 2.5),
-            brake_decel=rng.uniform(1.5, 3.5),
-        )
-        traffic.add("route", vehicle, "vehicle", size, _color(rng))
-        if rng.random() < 0.4:
-            size2 = _vehicle_size(rng)
-            s2 = s0 + size[0] / 2 + rng.uniform(8.0, 30.0) + size2[0] / 2
-            speed2 = 0.0 if mode == "stopped" else speed * rng.uniform(0.8, 1.1)
-            traffic.add(
-                "route",
-                Vehicle(
-                    name(),
-                    s2,
-                    speed2,
-                    max(speed2, 2.0),
-                    size2[0] / 2,
-                    size2[0] / 2,
-                    behaviour="stopped" if mode == "stopped" else "idm",
-                ),
-                "vehicle",
-                size2,
-                _color(rng),
-            )
-    # A follower behind the ego.
-    if rng.random() < 0.5:
-        size = _vehicle_size(rng)
-        s0 = s_ego0 - EGO_REAR_M - rng.uniform(5.0, 20.0) - size[0] / 2
-        speed = max(0.0, v_ego0 + rng.uniform(-1.0, 3.0))
-        traffic.add(
-            "route",
-            Vehicle(name(), s0, speed, cruise + rng.uniform(0.0, 3.0), size[0] / 2, size[0] / 2),
-            "vehicle",
-            size,
-            _color(rng),
-        )
-    # Other lanes of the main road.
-    for lane in road_map.lanes:
-        lane_id = lane.lane_id
-        if lane_id == built.ego_lane or lane.on_route or not lane_id.startswith("main"):
-            continue
-        path = Path(built.paths[lane_id])
-        s_here, _ = path.project(ego_point)
-        oncoming = "_b" in lane_id
-        for _ in range(int(rng.integers(0, 3))):
-            size = _vehicle_size(rng)
-            s0 = s_here[0] - rng.uniform(10.0, 130.0) if oncoming else s_here[0] + rng.uniform(-35.0, 60.0)
-            if not traffic.free(lane_id, s0, size[0]) or abs(s0 - s_here[0]) < 8.0:
-                continue
-            speed = rng.uniform(3.0, 15.0)
-            traffic.add(
-                lane_id,
-                Vehicle(name(), s0, speed, speed + rng.uniform(0.0, 2.0), size[0] / 2, size[0] / 2),
-                "vehicle",
-                size,
-                _color(rng),
-            )
-        # Static obstacles: a barrier or a parked car ahead in this lane.
-        if rng.random() < 0.2:
-            s0 = s_here[0] + (-1 if oncoming else 1) * rng.uniform(15.0, 70.0)
-            if rng.random() < 0.5:
-                size = np.array([0.6, rng.uniform(1.5, min(3.0, lane.width)), 1.0])
-                kind, color = "static", np.array([235.0, 120.0, 30.0])
-            else:
-                size = _vehicle_size(rng)
-                kind, color = "vehicle", _color(rng)
-            if traffic.free(lane_id, s0, size[0], margin=10.0):
-                traffic.add(
-                    lane_id,
-                    Vehicle(name(), s0, 0.0, 0.0, size[0] / 2, size[0] / 2, behaviour="stopped"),
-                    kind,
-                    size,
-                    color,
-                )
-    # Cross traffic waiting at the intersection.
-    if road_map.kind.startswith("intersection"):
-        box = road_map.extra["box"]
-        for lane in road_map.lanes:
-            if not lane.lane_id.startswith("cross") or rng.random() < 0.5:
-                continue
-            path = Path(built.paths[lane.lane_id])
-            entry = path.project(
-                np.array([[lane.centerline[0, 0], box[0, 1] if "_f" in lane.lane_id else box[2, 1]]])
-            )[0][0]
-            size = _vehicle_size(rng)
-            s0 = entry - 9.0 - size[0] / 2 - rng.uniform(0.0, 3.0)
-            traffic.add(
-                lane.lane_id,
-                Vehicle(name(), s0, 0.0, 0.0, size[0] / 2, size[0] / 2, behaviour="stopped"),
-                "vehicle",
-                size,
-                _color(rng),
-            )
-    return traffic
-
-
-def _run_to_poses(path: Path, run: PathRun) -> tuple[np.ndarray, np.ndarray]:
-    poses = path.poses(run.s)
-    velocity = run.v[:, None] * np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], -1)
-    return poses, velocity
-
-
-def _agent_tracks(traffic, paths: dict, runs: dict[str, PathRun], origin: np.ndarray, window=slice(None)):
-    """Every background vehicle's run over the timeline ``window``, in the ego frame at ``origin``."""
-    names = list(traffic.meta)
-    if not names:
-        return AgentTracks.empty()
-    tracks = [_run_to_poses(paths[traffic.meta[n]["path"]], runs[n]) for n in names]
-    poses = poses_to_local(np.stack([t[0][window] for t in tracks]), origin)
-    velocities = np.einsum("ij,atj->ati", rotation(-origin[2]), np.stack([t[1][window] for t in tracks]))
-    return AgentTracks(
-        ids=tuple(names),
-        kinds=tuple(traffic.meta[n]["kind"] for n in names),
-        poses=poses,
-        velocities=velocities,
-        sizes=np.stack([traffic.meta[n]["size"] for n in names]),
-        colors=np.stack([traffic.meta[n]["color"] for n in names]).astype(np.uint8),
-    )
-
-
-def _reference(
-    route: Path,
-    s_t0: float,
-    v_t0: float,
-    a_t0: float,
-    cruise: float,
-    leaders: list[tuple[np.ndarray, float]],
-    ego_params: IDMParams,
-) -> np.ndarray:
-    """(F, 8, 3) PDM-Closed-style proposals in the t = 0 frame: IDM on the route at speed fractions."""
-    steps = len(POSE_TIMES_S) * 5 + 1
-    origin = route.poses(s_t0)
-    proposals = []
-    for fraction in REFERENCE_SPEED_FRACTIONS:
-        vehicles = [
-            Vehicle(f"lead{i}", float(s[0]), 0.0, 0.0, half, half, behaviour="scripted", scripted_s=s)
-            for i, (s, half) in enumerate(leaders)
-        ]
-        vehicles.append(
-            Vehicle("ego", s_t0, v_t0, fraction * cruise, EGO_FRONT_M, EGO_REAR_M, params=ego_params, a0=a_t0)
-        )
-        runs = simulate_path(route, vehicles, steps, start_time_s=0.0)
-        poses = route.poses(runs["ego"].s[5::5])
-        proposals.append(poses_to_local(poses, origin))
-    return np.stack(proposals)
 
 
 def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -> DrivingSample | None:
@@ -352,7 +114,7 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
     ego_params = IDMParams(
         max_accel=float(rng.uniform(1.2, 1.8)), max_decel=3.2, max_jerk=3.0, max_lateral_accel=2.5
     )
-    traffic = _populate(rng, built, route, s_init, v_t0_guess, cruise)
+    traffic = populate_traffic(rng, built, route, s_init, v_t0_guess, cruise)
     ego = Vehicle("ego", s_init, v_t0_guess, cruise, EGO_FRONT_M, EGO_REAR_M, params=ego_params)
     traffic.by_path.setdefault("route", []).append(ego)
 
@@ -369,13 +131,13 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
         runs |= {name: PathRun(r.s[warm:], r.v[warm:], r.a[warm:]) for name, r in settled.items()}
 
     # Ego log and the t = 0 frame.
-    ego_global, _ = _run_to_poses(route, runs["ego"])
+    ego_global, _ = run_to_poses(route, runs["ego"])
     origin = ego_global[T0_INDEX].copy()
     ego_poses = poses_to_local(ego_global, origin)
     road_map = built.road_map.transformed(origin)
 
     names = list(traffic.meta)
-    agents = _agent_tracks(traffic, paths, runs, origin)
+    agents = agent_tracks(traffic, paths, runs, origin)
 
     # Ego status at t = 0 (ego frame): speed along the heading, lateral acceleration v^2 kappa.
     run = runs["ego"]
@@ -425,7 +187,7 @@ def _try_generate(rng: np.random.Generator, split: str, index: int, seed: int) -
         for n, k in zip(names, keep, strict=True)
         if k and traffic.meta[n]["path"] == "route" and runs[n].s[T0_INDEX] > run.s[T0_INDEX]
     ]
-    proposals = _reference(route, float(run.s[T0_INDEX]), v0, a0, cruise, leaders, ego_params)
+    proposals = reference_proposals(route, float(run.s[T0_INDEX]), v0, a0, cruise, leaders, ego_params)
     context = ScorerContext(road_map, agents, np.asarray(status.velocity), np.asarray(status.acceleration))
     ref_scores = scorer.score(proposals, context, joint=True)
     best = int(np.lexsort((ref_scores.progress, ref_scores.pdms))[-1])
@@ -454,8 +216,6 @@ def make_sample(split: str, index: int) -> DrivingSample:
     two-stage follow-ups); train / val / test are generated here.
     """
     if split == "hard":
-        from model.data.hard import make_hard_sample
-
         return make_hard_sample(index)
     seed = split_seed(split, index)
     for attempt in range(MAX_ATTEMPTS):

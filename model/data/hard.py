@@ -31,17 +31,16 @@ from model.data.agents import (
     time_index,
 )
 from model.data.camera import SceneCamera
-from model.data.generate import (
-    WARMUP_S,
-    _agent_tracks,
-    _populate,
-    _reference,
-    _run_to_poses,
-    driving_command,
-)
 from model.data.geometry import Path, box_corners, convex_overlap, poses_to_global, poses_to_local, rotation
 from model.data.roads import Marking, build_intersection
 from model.data.sample import POSE_TIMES_S, DrivingSample
+from model.data.scene_builder import WARMUP_S, driving_command
+
+# Public scene-building helpers, under the private names the scene code below uses.
+from model.data.scene_builder import agent_tracks as _agent_tracks
+from model.data.scene_builder import populate_traffic as _populate
+from model.data.scene_builder import reference_proposals as _reference
+from model.data.scene_builder import run_to_poses as _run_to_poses
 from model.data.traffic_lights import GREEN, RED, YELLOW, TrafficLights
 from model.evaluation.pdm import (
     EGO_FRONT_M,

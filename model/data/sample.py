@@ -23,7 +23,9 @@ import numpy as np
 from model.data.agents import AgentTracks, time_index
 from model.data.geometry import to_global, to_local
 from model.data.roads import RoadMap
+from model.data.scene_builder import driving_command
 from model.data.traffic_lights import TrafficLights
+from model.evaluation.pdm import ScorerContext, poses_to_states
 from model.types import (
     FRAME_INTERVAL_S,
     NUM_FUTURE_FRAMES,
@@ -127,10 +129,8 @@ class DrivingSample:
         poses = None if trajectory is None else trajectory_frame_poses(trajectory)
         return self.camera.frames(FUTURE_TIMES_S, poses, height, width)
 
-    def scorer_context(self):
+    def scorer_context(self) -> ScorerContext:
         """The PDM scorer's view of this scene (``model.evaluation.pdm.ScorerContext``)."""
-        from model.evaluation.pdm import ScorerContext, poses_to_states
-
         if self.road_map is None:
             raise ValueError(f"sample {self.token} has no map: it cannot be PDM-scored")
         logged = poses_to_states(self.ego_poses)
@@ -154,9 +154,6 @@ class DrivingSample:
         Its history reaches t = -2.0 s, before the logged timeline: that ego pose is extrapolated
         back from t = -1.5 s at constant velocity and the other agents are drawn as at t = -1.5 s.
         """
-        from model.data.generate import driving_command
-        from model.evaluation.pdm import poses_to_states
-
         times = tuple(t - PREVIOUS_FRAME_S for t in HISTORY_TIMES_S)
         origin = self.ego_poses[time_index(-PREVIOUS_FRAME_S)]
         world = np.stack([self._pose_at(t) for t in times])

@@ -5,8 +5,9 @@ import pickle
 import numpy as np
 import pytest
 
-from model.data.generate import ProceduralDataset, driving_command, make_sample, split_seed
+from model.data.generate import ProceduralDataset, make_sample, split_seed
 from model.data.sample import trajectory_frame_poses
+from model.data.scene_builder import driving_command
 from model.evaluation.pdm import PDMScorer
 from model.types import EgoStatus, InvalidInputError, validate_trajectory
 
