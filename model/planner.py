@@ -20,11 +20,9 @@ from torch import nn
 from model.layers import ConvMlp, Mlp, TransformerDecoder, head, init_normal, sincos_2d
 from model.presets import LATENT_CHANNELS, PATCH_SIZE, WorldDriveConfig
 from model.trajectory_encoder import POSE_FEATURES, TrajectoryEncoder
-from model.types import EGO_STATUS_DIM, NUM_POSES
+from model.types import EGO_STATUS_DIM, NUM_POSES, SIM_KEYS
 from model.vocabulary import anchor_distances
 
-# Simulation heads in the authors' order (reference 1.10 sim_keys).
-SIM_KEYS = ("nc", "dac", "ep", "ttc", "comfort")
 SCORE_KEYS = ("imitation", "nc", "dac", "ttc", "comfort", "ep")
 # S = 0.1 log p_im + 0.5 log NC + 0.5 log DAC + 1.0 log(5 TTC + 2 C + 5 EP).
 SCORE_WEIGHTS = {"imitation": 0.1, "nc": 0.5, "dac": 0.5, "weighted": 1.0}

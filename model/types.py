@@ -20,6 +20,10 @@ NUM_FUTURE_FRAMES = 9  # t = 0.5 .. 4.5 s
 FRAME_INTERVAL_S = 0.5
 DRIVING_COMMANDS: tuple[str, ...] = ("left", "straight", "right", "unknown")
 EGO_STATUS_DIM = len(DRIVING_COMMANDS) + 4
+# The PDM sub-scores the planner's five simulation heads predict, in the authors' order (the
+# ``sim_keys`` of their ``navsim/agents/worlddrive/worlddrive_features.py``): the planner's heads,
+# the training cache's per-anchor targets and the evaluations all index sub-scores this way.
+SIM_KEYS: tuple[str, ...] = ("nc", "dac", "ep", "ttc", "comfort")
 
 # Bounds beyond which a value is not a physical driving state (rejected, never clipped).
 MAX_SPEED_MPS = 60.0

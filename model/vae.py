@@ -22,6 +22,7 @@ from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from diffusers import AutoencoderKLCogVideoX
 from torch import nn
@@ -30,6 +31,16 @@ from model.presets import LATENT_CHANNELS, NUM_PADDING_FRAMES, TEMPORAL_COMPRESS
 from model.types import NUM_HISTORY_FRAMES
 
 HISTORY_CHUNK_FRAMES = NUM_PADDING_FRAMES  # frames per causal encoder chunk
+
+
+def frames_to_tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """uint8 video frames (B, T, H, W, 3) -> the VAE's float32 input (B, T, 3, H, W) in [-1, 1].
+
+    x * (2 / 255) - 1, the same mapping as ``WorldDrive.prepare_frames`` (without its resize), for
+    frames already at the VAE's size (the training caches, rendered futures).
+    """
+    tensor = frames if isinstance(frames, torch.Tensor) else torch.from_numpy(np.array(frames))
+    return tensor.permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0
 
 
 def build_cogvideox_vae(config: WorldDriveConfig) -> AutoencoderKLCogVideoX:

@@ -1,23 +1,16 @@
-"""Helpers the phases share: building/loading the model, frame conversion, freezing, saving."""
+"""Helpers the phases share: building/loading the model, freezing, saving."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-import torch
 from torch import nn
 
 from model.vocabulary import TrajectoryVocabulary
 from model.worlddrive import WorldDrive
 
 BENCHMARK_VOCABULARY_SOURCE = "procedural-train-kmeans"
-
-
-def frames_to_tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """uint8 (B, T, H, W, 3) -> float32 (B, T, 3, H, W) in [-1, 1] (x / 255 * 2 - 1, as prepare_frames)."""
-    tensor = frames if isinstance(frames, torch.Tensor) else torch.from_numpy(np.array(frames))
-    return tensor.permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0
 
 
 def freeze(module: nn.Module) -> nn.Module:

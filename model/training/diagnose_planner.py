@@ -25,9 +25,10 @@ import numpy as np
 import torch
 
 from model.data.sample import DrivingSample
-from model.planner import SIM_KEYS, planner_scores
+from model.evaluation.anchors import anchor_targets
+from model.planner import planner_scores
 from model.training.evaluate_plan import model_inputs
-from model.training.frame_cache import anchor_targets
+from model.types import SIM_KEYS
 from model.worlddrive import WorldDrive
 
 TRUE_LOGIT_CLAMP = 1e-4  # true sub-scores of 0 / 1 become logits of about -/+ 9.2

@@ -43,8 +43,8 @@ import numpy as np
 import torch
 
 from model.evaluation import generative_metrics
-from model.training.common import frames_to_tensor
-from model.training.frame_cache import counterfactual_anchor
+from model.evaluation.anchors import counterfactual_anchor
+from model.vae import frames_to_tensor
 from model.worlddrive import WorldDrive
 
 SSIM_C1 = (0.01 * 255) ** 2

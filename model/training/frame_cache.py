@@ -6,11 +6,12 @@ it stores (``.npy`` memory maps in one directory):
 - ``history`` (N, 4, H, W, 3) uint8: front-camera frames at t = -1.5 .. 0 s;
 - ``future`` (N, 9, H, W, 3) uint8: the expert's true future, t = 0.5 .. 4.5 s;
 - ``cf_trajectory`` (N, 8, 3) and ``cf_future`` (N, 9, H, W, 3): a counterfactual trajectory (a
-  vocabulary anchor drawn per sample, at least ``MIN_COUNTERFACTUAL_DISTANCE`` from the expert) and
-  the renderer's true views driving it;
+  vocabulary anchor drawn per sample, ``model.evaluation.anchors.counterfactual_anchor``) and the
+  renderer's true views driving it;
 - ``expert`` (N, 8, 3), ``ego`` (N, 8) (``EgoStatus.to_vector``);
-- ``anchor_sims`` (N, A, 5) in ``model.planner.SIM_KEYS`` order and ``anchor_pdms`` (N, A): the PDM
-  scorer's sub-scores of every anchor, the planner's simulation targets.
+- ``anchor_sims`` (N, A, 5) in ``model.types.SIM_KEYS`` order and ``anchor_pdms`` (N, A): the PDM
+  scorer's sub-scores of every anchor (``model.evaluation.anchors.anchor_targets``), the planner's
+  simulation targets.
 
 Building is parallel (a process pool) and resumable: ``done.npy`` marks finished rows, so an
 interrupted build continues where it stopped. ``meta.json`` names what the cache holds; opening a
@@ -26,13 +27,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
-from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES, NUM_POSES
+from model.data.generate import make_sample, split_seed
+from model.evaluation.anchors import anchor_targets, counterfactual_anchor
+from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES, NUM_POSES, SIM_KEYS
 
 CACHE_VERSION = 1
-MIN_COUNTERFACTUAL_DISTANCE = 3.0  # 24-d L2 (model.vocabulary.anchor_distances) from the expert
-COUNTERFACTUAL_SEED = 7_000_003
-NUM_SIM_TARGETS = 5
+NUM_SIM_TARGETS = len(SIM_KEYS)
 FLUSH_EVERY = 64
 
 
@@ -70,33 +73,10 @@ def array_layout(spec: CacheSpec) -> dict[str, tuple[tuple[int, ...], np.dtype]]
     }
 
 
-def counterfactual_anchor(expert: np.ndarray, anchors: np.ndarray, split_seed: int) -> int:
-    """The index of the anchor a sample's counterfactual drives (deterministic per sample)."""
-    distances = np.linalg.norm((anchors - expert[None]).reshape(len(anchors), -1), axis=1)
-    eligible = np.flatnonzero(distances >= MIN_COUNTERFACTUAL_DISTANCE)
-    if len(eligible) == 0:
-        eligible = np.arange(len(anchors))
-    rng = np.random.default_rng([COUNTERFACTUAL_SEED, split_seed])
-    return int(rng.choice(eligible))
-
-
-def anchor_targets(sample, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The PDM scorer on every anchor of one ``DrivingSample``: (N, 5) float32 sub-scores in
-    ``model.planner.SIM_KEYS`` order (the planner's simulation targets) and (N,) float32 PDMS."""
-    from model.evaluation.pdm import PDMScorer
-    from model.planner import SIM_KEYS
-
-    result = PDMScorer().score(anchors.astype(np.float64), sample.scorer_context())
-    sims = np.stack([getattr(result, key) for key in SIM_KEYS], axis=-1)
-    return sims.astype(np.float32), result.pdms.astype(np.float32)
-
-
 def render_sample(
     split: str, index: int, height: int, width: int, anchors: np.ndarray
 ) -> dict[str, np.ndarray]:
     """Every cached array of one sample (generated, rendered and PDM-scored here)."""
-    from model.data.generate import make_sample, split_seed
-
     sample = make_sample(split, index)
     expert = sample.expert_trajectory.astype(np.float32)
     cf_trajectory = anchors[counterfactual_anchor(expert, anchors, split_seed(split, index))]
@@ -117,8 +97,6 @@ _WORKER_STATE: dict = {}
 
 
 def _init_worker(split: str, height: int, width: int, anchors: np.ndarray) -> None:
-    import torch
-
     torch.set_num_threads(1)
     _WORKER_STATE.update(split=split, height=height, width=width, anchors=anchors)
 
@@ -164,8 +142,6 @@ def build_frame_cache(
     progress: bool = True,
 ) -> FrameCache:
     """Build (or finish building) the cache of ``split[0:count]`` and open it. Idempotent."""
-    from tqdm import tqdm
-
     anchors = np.asarray(anchors, dtype=np.float32)
     spec = CacheSpec(split, count, size[0], size[1], len(anchors), anchors_fingerprint(anchors))
     root = cache_directory(base, spec)

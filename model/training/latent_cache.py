@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from model.presets import FUTURE_LATENT_FRAMES, HISTORY_LATENT_FRAMES, LATENT_CHANNELS
-from model.training.common import frames_to_tensor
 from model.training.frame_cache import FrameCache
+from model.vae import frames_to_tensor
 from model.worlddrive import WorldDrive, default_precision
 
 ENCODE_BATCH = 8

@@ -17,11 +17,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.training.common import frames_to_tensor
 from model.training.frame_cache import FrameCache
 from model.training.trainer import Objective
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES
-from model.vae import CogVideoXVAE
+from model.vae import CogVideoXVAE, frames_to_tensor
 
 CLIP_FRAMES = NUM_FUTURE_FRAMES  # 9 frames -> 3 latent frames, as the world model's futures
 TIMELINE_FRAMES = NUM_HISTORY_FRAMES + NUM_FUTURE_FRAMES
