@@ -1,4 +1,16 @@
-"""``worlddrive eval baselines``: the baseline table (PDMS or EPDMS) on a procedural benchmark split."""
+"""``worlddrive eval baselines|plan|world-model|planner-heads`` and ``worlddrive bench data``.
+
+- ``eval baselines``: the baseline planners' table (PDMS or EPDMS) on a procedural benchmark split;
+- ``eval plan``: a trained checkpoint's planner and rewarder rows beside them (``model.evaluation.plan``);
+- ``eval world-model``: the world model against the renderer's true futures
+  (``model.evaluation.world_model``);
+- ``eval planner-heads``: where the planner's top-1 loses PDMS, head by head
+  (``model.evaluation.planner_heads``);
+- ``bench data``: the benchmark's own cost (generating, rendering, scoring).
+
+Heavy imports (torch, the model, the benchmark) happen inside the handlers, so building the command
+line (``worlddrive --help``) stays cheap.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +18,10 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
+
+# The shipped checkpoint (what ``worlddrive train all`` writes by default).
+DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 
 
 def register(cli) -> None:
@@ -30,6 +46,71 @@ def register(cli) -> None:
     parser.add_argument("--cache-dir", default="var/cache", help="where fitted anchors are cached")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
 
+    plan = cli.add_command(
+        "plan",
+        "PDM-score (NAVSIM v1) or EPDMS-score (NAVSIM v2) a trained checkpoint on a procedural split "
+        "beside the baselines",
+        _eval_plan,
+        group="eval",
+    )
+    plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
+    add_scoring_arguments(plan)
+    plan.add_argument(
+        "--top-k",
+        type=_positive,
+        nargs="+",
+        default=None,
+        help="rewarder Top-K rows (default: 1 3 5 10 for pdms; the served K for epdms); the served K is "
+        "always scored",
+    )
+    plan.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="NAME=CHECKPOINT",
+        help="another checkpoint to score on the same samples (an ablation row); repeatable",
+    )
+    plan.add_argument("--no-baselines", action="store_true", help="skip the benchmark baselines")
+    plan.add_argument("--vocabulary-samples", type=_positive, default=4096)
+    plan.add_argument("--anchors-cache-dir", default="var/cache")
+    _add_report_arguments(plan)
+
+    world = cli.add_command(
+        "world-model",
+        "world model vs the renderer's true future: PSNR/SSIM per frame and FID/FVD (not checked against "
+        "the reference implementations) for expert and counterfactual trajectories, and the "
+        "motion-sensitivity analysis (plot + numbers)",
+        _eval_world_model,
+        group="eval",
+    )
+    world.add_argument("--samples", type=_positive, default=32, help="test samples (default 32)")
+    world.add_argument("--split", choices=("train", "val", "test"), default="test")
+    world.add_argument("--steps", type=_positive, default=None, help="sampling steps (default: the preset's)")
+    world.add_argument(
+        "--trajectories", type=_positive, default=6, help="trajectories per sample for motion sensitivity"
+    )
+    world.add_argument("--plot", default="runs/eval/motion_sensitivity.png", help="where the PNG goes")
+    world.add_argument(
+        "--no-fid-fvd",
+        dest="fid_fvd",
+        action="store_false",
+        help="skip FID / FVD (InceptionV3 + I3D on CPU: about 0.5 s per frame and 2 s per clip on a busy "
+        "2-core machine)",
+    )
+    world.add_argument("--seed", type=int, default=0)
+    _add_report_arguments(world)
+
+    heads = cli.add_command(
+        "planner-heads",
+        "where the planner's top-1 loses PDMS: its pick beside the picks with the true sub-scores of one "
+        "head or all five (every anchor PDM-scored), and each head's error",
+        _eval_planner_heads,
+        group="eval",
+    )
+    heads.add_argument("--samples", type=_positive, default=300, help="samples of the split (default 300)")
+    heads.add_argument("--split", choices=("train", "val", "test"), default="test")
+    _add_report_arguments(heads)
+
     bench = cli.add_command(
         "data",
         "time the procedural benchmark: generating samples, rendering their 13 frames, PDM-scoring anchors",
@@ -49,6 +130,14 @@ def _positive(text: str) -> int:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
     return value
+
+
+def _add_report_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--checkpoint``, ``--threads``, ``--json`` and ``--json-out`` of an eval command."""
+    parser.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT)
+    parser.add_argument("--threads", type=_positive, default=2)
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+    parser.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
 
 def _baselines(args: argparse.Namespace) -> int:
@@ -220,3 +309,167 @@ def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="EPDMS pseudo-simulation stages (default: 2 on hard, else 1)",
     )
+
+
+def _eval_plan(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.generate import iter_split
+    from model.evaluation.anchors import train_anchors
+    from model.evaluation.baselines import baseline_planners
+    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms
+    from model.evaluation.plan import (
+        evaluate_model,
+        evaluate_model_epdms,
+        format_reports,
+        gap_closed,
+        paired_vs_planner,
+        table_rows,
+    )
+    from model.evaluation.runner import TABLE_COLUMNS, evaluate
+    from model.worlddrive import WorldDrive
+
+    try:
+        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
+    except ValueError as error:
+        print(error, file=sys.stderr)
+        return 2
+    epdms = args.metric == "epdms"
+    reactive, two_stage = traffic == "reactive", stages == 2
+    torch.set_num_threads(args.threads)
+    checkpoints = {"worlddrive": args.checkpoint}
+    for entry in args.compare:
+        name, sep, path = entry.partition("=")
+        if not sep or not name or not path:
+            print(f"--compare expects NAME=CHECKPOINT, got {entry!r}", file=sys.stderr)
+            return 2
+        checkpoints[name] = path
+    samples = list(iter_split(args.split, args.samples))
+    top_ks = args.top_k or ([] if epdms else [1, 3, 5, 10])
+    evaluations = []
+    served_k = None
+    for name, path in checkpoints.items():
+        model = WorldDrive.from_pretrained(path)
+        served_k = model.config.topk if served_k is None else served_k
+        ks = tuple(sorted({*top_ks, served_k}))
+        if epdms:
+            evaluation = evaluate_model_epdms(
+                model, samples, ks, name, reactive=reactive, two_stage=two_stage
+            )
+        else:
+            evaluation = evaluate_model(model, samples, ks, name=name)
+        evaluations.append(evaluation)
+    baselines = []
+    if not args.no_baselines:
+        anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        if epdms:
+            baselines = evaluate_baselines_epdms(anchors, samples, reactive=reactive, two_stage=two_stage)
+        else:
+            baselines = evaluate(baseline_planners(anchors), samples)
+    reports = [r for e in evaluations for r in e.reports.values()] + baselines
+    means = {r.name: r.means()[args.metric] for r in reports}
+    main = evaluations[0]
+    # what the service runs (k = config.topk); k = 1 is the planner alone
+    served = "worlddrive: planner" if served_k == 1 and epdms else f"worlddrive: rewarder top-{served_k}"
+    gap = None
+    if baselines and served in means:
+        gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
+    out = {
+        "split": args.split,
+        "metric": args.metric,
+        "traffic": traffic,
+        "stages": stages,
+        "samples": len(samples),
+        "checkpoints": checkpoints,
+        "rows": table_rows(reports),
+        "served_row": served,
+        "gap_closed_vs_constant_velocity": gap,
+        "paired_vs_planner": {e.name: paired_vs_planner(e, args.metric) for e in evaluations},
+        "seconds": {e.name: {"plan": e.plan_seconds, "score": e.score_seconds} for e in evaluations},
+    }
+    _write_json(out, args.json_out)
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    if epdms:
+        print(
+            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
+        )
+    else:
+        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+    print(format_reports(reports, EPDMS_COLUMNS if epdms else TABLE_COLUMNS))
+    if gap is not None:
+        print(
+            f"\n{served} closes {100 * gap:.1f}% of the constant-velocity -> expert {args.metric.upper()} gap"
+        )
+    print(f"\nPaired {args.metric.upper()} difference from the same model's planner alone, same samples:")
+    paired = out["paired_vs_planner"]
+    width = max((len(f"{n}: {v}") for n, variants in paired.items() for v in variants), default=0) + 2
+    for name, variants in paired.items():
+        for variant, d in variants.items():
+            print(
+                f"  {f'{name}: {variant}':<{width}}{100 * d['mean']:+6.2f} "
+                f"+- {100 * d['standard_error']:.2f} "
+                f"(better in {100 * d['better']:.0f} %, worse in {100 * d['worse']:.0f} %)"
+            )
+    print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
+    return 0
+
+
+def _eval_world_model(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.evaluation.world_model import evaluate_world_model, format_report
+    from model.worlddrive import WorldDrive
+
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    report = evaluate_world_model(
+        model,
+        args.split,
+        args.samples,
+        steps=args.steps,
+        trajectories=args.trajectories,
+        seed=args.seed,
+        plot_path=args.plot,
+        fid_fvd=args.fid_fvd,
+    )
+    _write_json(report, args.json_out)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(format_report(report))
+    return 0
+
+
+def _eval_planner_heads(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.generate import iter_split
+    from model.evaluation.planner_heads import collect_head_inputs, diagnose_heads, format_diagnosis
+    from model.worlddrive import WorldDrive
+
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    samples = list(iter_split(args.split, args.samples))
+    report = diagnose_heads(collect_head_inputs(model, samples))
+    report.update(split=args.split, checkpoint=args.checkpoint)
+    _write_json(report, args.json_out)
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    title = f"Planner heads, {args.split} split, {report['samples']} samples ({args.checkpoint}; PDMS in %)"
+    print(format_diagnosis(report, title))
+    return 0
+
+
+def _write_json(report: dict, path: str | None) -> None:
+    if path is None:
+        return
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(json.dumps(report, indent=2))

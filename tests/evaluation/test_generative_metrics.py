@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from model.evaluation import generative_metrics as gm
-from model.training.evaluate_world_model import fid_fvd_report
+from model.evaluation.world_model import fid_fvd_report
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -23,11 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from sklearn.metrics import roc_auc_score
 
 from model.data.sample import DrivingSample
 from model.evaluation.anchors import anchor_targets
+from model.evaluation.plan import model_inputs
 from model.planner import planner_scores
-from model.training.evaluate_plan import model_inputs
 from model.types import SIM_KEYS
 from model.worlddrive import WorldDrive
 
@@ -79,8 +80,6 @@ def _picks(inputs: HeadInputs, sim_logits: torch.Tensor) -> np.ndarray:
 
 
 def _auc(positive: np.ndarray, predicted: np.ndarray) -> float | None:
-    from sklearn.metrics import roc_auc_score
-
     if positive.all() or not positive.any():
         return None
     return float(roc_auc_score(positive, predicted))

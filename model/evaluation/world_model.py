@@ -37,14 +37,19 @@ each carries its sample counts.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
+from model.data.generate import iter_split, split_seed
 from model.evaluation import generative_metrics
 from model.evaluation.anchors import counterfactual_anchor
+from model.presets import HISTORY_LATENT_FRAMES
 from model.vae import frames_to_tensor
+from model.world_model import make_scheduler
 from model.worlddrive import WorldDrive
 
 SSIM_C1 = (0.01 * 255) ** 2
@@ -61,8 +66,6 @@ def psnr(generated: np.ndarray, reference: np.ndarray) -> float:
 
 def ssim(generated: np.ndarray, reference: np.ndarray) -> float:
     """Mean SSIM of two uint8 RGB images (H, W, 3), Gaussian 11x11 window, sigma 1.5."""
-    import cv2
-
     x = generated.astype(np.float64)
     y = reference.astype(np.float64)
 
@@ -138,8 +141,6 @@ def evaluate_world_model(
     fid_fvd: bool = True,
 ) -> dict:
     """The report described in the module docstring, as a JSON-ready dict."""
-    from model.data.generate import iter_split, split_seed
-
     model.eval()
     height, width = model.world_model_image_size
     anchors = model.vocabulary.anchors.astype(np.float64)
@@ -274,9 +275,6 @@ def trajectory_swap_errors(
     tokens (``own``) and with the expert's (``swapped``), and the latent MSE between the two true
     futures (``between``). ``cf_video`` (B, 9, H, W, 3) uint8; ``expert_future`` the VAE latents of
     the expert's true future (B, 3, 16, h, w); the noise of row i comes from ``seeds[i]``."""
-    from model.presets import HISTORY_LATENT_FRAMES
-    from model.world_model import make_scheduler
-
     dit = model.world_model
     scheduler = make_scheduler(dit.scheduler_config, "ddim")
     with torch.inference_mode():
@@ -324,8 +322,6 @@ def _swap_report(chunks: list[dict[str, np.ndarray]]) -> dict:
 def fid_fvd_report(comparisons: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
     """FID (frames) and FVD (clips) per comparison ``name: (generated, true)``, each (B, T, H, W, 3)
     uint8; features of an array used twice are computed once. A distance needs >= 2 of each."""
-    import time
-
     started = time.perf_counter()
     cache: dict[tuple[str, int], np.ndarray] = {}
 
@@ -365,6 +361,7 @@ def fid_fvd_report(comparisons: dict[str, tuple[np.ndarray, np.ndarray]]) -> dic
 
 
 def _plot(distances: np.ndarray, cosines: np.ndarray, path: Path) -> Path:
+    # matplotlib only when a plot is asked for, and its Agg backend chosen before pyplot loads.
     import matplotlib
 
     matplotlib.use("Agg")

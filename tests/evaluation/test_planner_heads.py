@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from model.evaluation.planner_heads import HeadInputs, diagnose_heads, format_diagnosis
 from model.planner import SIM_KEYS
-from model.training.diagnose_planner import HeadInputs, diagnose_heads, format_diagnosis
 from worlddrive.cli import main
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "worlddrive-cpu"
