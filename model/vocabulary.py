@@ -114,7 +114,7 @@ class TrajectoryVocabulary:
         source: str = "fit",
     ) -> TrajectoryVocabulary:
         """k-means (scikit-learn) over flattened (N, 8, 3) trajectories -> ``num_anchors`` centroids."""
-        from sklearn.cluster import KMeans
+        from sklearn.cluster import KMeans  # only when fitting: loading a model needs no sklearn
 
         data = np.asarray(trajectories, dtype=np.float64)
         if data.ndim != 3 or data.shape[1:] != (NUM_POSES, 3):

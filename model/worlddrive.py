@@ -24,6 +24,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -305,8 +306,6 @@ class WorldDrive(nn.Module):
 
         Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1 (reference 1.1).
         """
-        import cv2
-
         if len(images) != NUM_HISTORY_FRAMES:
             raise InvalidInputError(
                 "frames", f"expected {NUM_HISTORY_FRAMES} history frames, got {len(images)}"

@@ -11,6 +11,7 @@ checkpoints; every rank trains its slice of each batch.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -18,9 +19,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.evaluation.anchors import train_anchors
+from model.presets import get_config
+from model.rewarder import FutureAwareRewarder
+from model.training.common import check_vocabulary, load_model, save_model
 from model.training.distributed import DistributedContext, barrier, setup, teardown
+from model.training.frame_cache import build_frame_cache
+from model.training.latent_cache import build_latent_cache
+from model.training.planner_phase import PlannerObjective, prepare_planner
+from model.training.rewarder_phase import RewarderObjective, prepare_candidates
 from model.training.schedule import PHASES, phase_defaults
 from model.training.trainer import TrainConfig, train
+from model.training.vae_phase import VAEObjective
+from model.training.world_model_phase import WorldModelObjective
 
 
 @dataclass(frozen=True)
@@ -76,9 +87,6 @@ class PhaseOptions:
 
 def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
     """The benchmark's 256 k-means anchors (``model.evaluation.anchors.train_anchors``, cached)."""
-    from model.evaluation.anchors import train_anchors
-    from model.presets import get_config
-
     return train_anchors(
         options.vocabulary_samples,
         get_config(options.preset).num_anchors,
@@ -87,9 +95,6 @@ def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
 
 
 def _frames(options: PhaseOptions, context: DistributedContext, anchors: np.ndarray):
-    from model.presets import get_config
-    from model.training.frame_cache import build_frame_cache
-
     size = get_config(options.preset).world_model_image_size
     if context.is_main:
         build_frame_cache(
@@ -106,8 +111,6 @@ def _frames(options: PhaseOptions, context: DistributedContext, anchors: np.ndar
 
 
 def _latents(options: PhaseOptions, context: DistributedContext, model, frames):
-    from model.training.latent_cache import build_latent_cache
-
     if context.is_main:
         build_latent_cache(
             model, frames, options.cache_dir, options.future_samples, progress=options.progress
@@ -130,8 +133,6 @@ def _train(objective, options: PhaseOptions, context: DistributedContext, name: 
 
 
 def _finish(options: PhaseOptions, context: DistributedContext, model, phase: str, summary: dict) -> dict:
-    from model.training.common import save_model
-
     if context.is_main:
         save_model(model, options.out)
         record = {"phase": phase, "options": asdict(options), **summary}
@@ -142,9 +143,6 @@ def _finish(options: PhaseOptions, context: DistributedContext, model, phase: st
 
 def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
     """Fit the cpu preset's VAE on cached frames; writes a checkpoint whose VAE is trained."""
-    from model.training.common import load_model
-    from model.training.vae_phase import VAEObjective
-
     if options.preset != "cpu":
         raise ValueError("train vae is for the 'cpu' preset; the paper preset uses CogVideoX's VAE, frozen")
     anchors = benchmark_anchors(options)
@@ -160,8 +158,6 @@ def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def _load_with_latents(options: PhaseOptions, context: DistributedContext):
     """The ``init`` model (checked against the benchmark vocabulary), the frame cache and its latents."""
-    from model.training.common import check_vocabulary, load_model
-
     anchors = benchmark_anchors(options)
     model = load_model(options.init, options.preset, options.seed, anchors)
     check_vocabulary(model, anchors)
@@ -171,8 +167,6 @@ def _load_with_latents(options: PhaseOptions, context: DistributedContext):
 
 def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
     """TA-DWM on latents of the (frozen) VAE of ``init``."""
-    from model.training.world_model_phase import WorldModelObjective
-
     model, frames, latents = _load_with_latents(options, context)
     if options.trajectory_adaln:
         model.enable_trajectory_adaln()
@@ -196,8 +190,6 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
     """The planner with L_plan on frozen inherited (or re-initialised, trainable) encoders."""
-    from model.training.planner_phase import PlannerObjective, prepare_planner
-
     model, frames, latents = _load_with_latents(options, context)
     prepare_planner(model, options.representation, options.seed, options.reinit_planner)
     objective = PlannerObjective(model, latents, frames, options.representation)
@@ -207,8 +199,6 @@ def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
     """The Future-aware Rewarder on candidates from the frozen planner of ``init``."""
-    from model.training.rewarder_phase import RewarderObjective, prepare_candidates
-
     model, frames, latents = _load_with_latents(options, context)
     candidates_dir = Path(options.candidates_dir or Path(options.run_dir) / "candidates")
     if context.is_main:
@@ -225,8 +215,6 @@ def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
         )
     barrier(context)
     if options.reinit_rewarder:
-        from model.rewarder import FutureAwareRewarder
-
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(options.seed)
             model.rewarder.load_state_dict(FutureAwareRewarder(model.config).state_dict())
@@ -307,8 +295,6 @@ def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root:
 
 def set_threads(threads: int | None) -> None:
     """torch intra-op threads for this process (default: 2 / local world size, at least 1)."""
-    import os
-
     if threads is None:
         threads = max(1, 2 // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     torch.set_num_threads(threads)

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from model.presets import FUTURE_LATENT_FRAMES, HISTORY_LATENT_FRAMES, LATENT_CHANNELS
 from model.training.frame_cache import FrameCache
@@ -70,8 +71,6 @@ def build_latent_cache(
     progress: bool = True,
 ) -> LatentCache:
     """Encode ``frames`` with ``model.vae`` into ``base/<frame cache>-vae<hash>-f<F>`` and open it."""
-    from tqdm import tqdm
-
     count = len(frames)
     future_count = count if future_count is None else min(int(future_count), count)
     root = Path(base) / f"{frames.root.name}-vae{vae_fingerprint(model)}-f{future_count}"

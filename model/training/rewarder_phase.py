@@ -21,7 +21,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from model.data.generate import make_sample
+from model.evaluation.pdm import PDMScorer
 from model.planner import select_top_k
 from model.rewarder import alignment_loss, reward_loss
 from model.training.frame_cache import FrameCache
@@ -71,9 +74,6 @@ def _init_scorer(split: str) -> None:
 
 
 def _score_pool(job: tuple[int, np.ndarray]) -> np.ndarray:
-    from model.data.generate import make_sample
-    from model.evaluation.pdm import PDMScorer
-
     index, trajectories = job
     sample = make_sample(_SCORER_STATE["split"], index)
     return PDMScorer().score(trajectories.astype(np.float64), sample.scorer_context()).pdms.astype(np.float32)
@@ -96,8 +96,6 @@ def prepare_candidates(
 
     Candidates already there are reused when their count and sampling match, else computed again.
     """
-    from tqdm import tqdm
-
     if sampling not in CANDIDATE_SAMPLINGS:
         raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
     out = Path(out_dir)

@@ -22,7 +22,10 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
 
 from model.training.distributed import DistributedContext, barrier, mean_across_replicas
 
@@ -120,7 +123,7 @@ class MetricsLog:
         self.path = run_dir / METRICS_FILE
         self._writer = None
         if enabled:
-            try:
+            try:  # imported here: tensorboard is an optional dependency
                 from torch.utils.tensorboard import SummaryWriter
 
                 self._writer = SummaryWriter(str(run_dir / "tensorboard"))
@@ -178,8 +181,6 @@ def train(
     that step is reached (a time-boxed run; rerun to continue). Under DDP the summary carries every
     replica's parameter checksum (``replica_checksums``; they must be equal) and its own last loss.
     """
-    from tqdm import tqdm
-
     run_dir = Path(run_dir)
     if context.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -208,8 +209,6 @@ def train(
         _truncate_csv(run_dir / METRICS_FILE, start_step)
     model: nn.Module = objective
     if context.enabled:
-        from torch.nn.parallel import DistributedDataParallel
-
         device_ids = [context.device.index] if context.device.type == "cuda" else None
         model = DistributedDataParallel(objective, device_ids=device_ids)
     log = MetricsLog(run_dir, context.is_main)
@@ -279,8 +278,6 @@ def gather_floats(value: float, context: DistributedContext) -> list[float]:
     """Every replica's ``value``, in rank order (a one-element list in a single process)."""
     if not context.enabled:
         return [value]
-    import torch.distributed as dist
-
     device = context.device if context.device.type == "cuda" else torch.device("cpu")
     mine = torch.tensor([value], dtype=torch.float64, device=device)
     gathered = [torch.zeros_like(mine) for _ in range(context.world_size)]
