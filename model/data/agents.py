@@ -27,9 +27,6 @@ def time_index(t_s: float) -> int:
     return int(round((t_s - TIMELINE_START_S) / DT_S))
 
 
-AGENT_KINDS = ("vehicle", "static")
-
-
 @dataclass(frozen=True)
 class AgentTracks:
     """Other road users on the 10 Hz timeline (t = -1.5 .. 5.0 s), one frame for all arrays.

@@ -43,7 +43,6 @@ YELLOW = (230, 190, 40)
 HAZE = np.array([186, 198, 210], dtype=np.float32)
 SKY_TOP = np.array([92, 140, 210], dtype=np.float32)
 SKY_HORIZON = np.array([196, 214, 232], dtype=np.float32)
-BARRIER = (235, 120, 30)
 
 
 @dataclass(frozen=True)

@@ -91,10 +91,6 @@ class RoadMap:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
 
-    @property
-    def route_lane_ids(self) -> tuple[str, ...]:
-        return tuple(lane.lane_id for lane in self.lanes if lane.on_route)
-
     # ---- shapely geometries (prepared, for vectorised point-in-polygon tests)
     @cached_property
     def drivable_area(self):

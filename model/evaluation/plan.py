@@ -46,9 +46,6 @@ class PlanEvaluation:
     plan_seconds: float = 0.0
     score_seconds: float = 0.0
 
-    def means(self) -> dict[str, dict[str, float]]:
-        return {key: report.means() for key, report in self.reports.items()}
-
 
 def agent_input_tensors(model: WorldDrive, inputs: list[AgentInput]) -> tuple[torch.Tensor, torch.Tensor]:
     """History frames at planner size (as the service prepares them) and ego-status vectors."""
