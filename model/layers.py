@@ -2,8 +2,8 @@
 
 The decoder reproduces ``nn.TransformerDecoder(batch_first=True, norm_first=False, activation=relu)``
 layer for layer (self-attention, cross-attention, FFN, each followed by residual + LayerNorm) but
-calls ``F.scaled_dot_product_attention`` directly: on CPU with bf16 autocast at batch > 1 the
-stock module falls onto a slow path, this one is about 2x faster (dependencies.md).
+calls ``F.scaled_dot_product_attention`` directly, because on CPU with bf16 autocast at batch > 1
+the stock module falls onto a slow path that SDPA avoids (the measurements are in the documentation).
 """
 
 from __future__ import annotations

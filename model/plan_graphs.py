@@ -3,8 +3,8 @@
 Why: eager PyTorch takes Python's GIL for every op (about 1000 per plan forward). In the service,
 two /plan worker threads and the event loop (HTTP parsing, JSON) then queue behind each other for it
 on every op. A traced graph runs in C++ and holds the GIL once per call, so the workers run side by
-side. Measured on the 2-core Xeon, bf16, batch 1, two threads planning at once beside a Python thread
-busy 30 % of the time: p50 15.5 ms and p99 23 ms traced, against 21 and 31 ms eager.
+side: where several threads plan beside a busy event loop, tracing lowers both the median and the
+tail latency (the measurements are in the documentation).
 
 The graphs are ``torch.jit.trace`` + ``torch.jit.freeze`` of the eager modules, so they compute
 exactly what eager computes (tested bit for bit); autocast casts are recorded at trace time. They

@@ -4,7 +4,8 @@ A :class:`WorldDriveConfig` is the architecture (it is what ``config.json`` stor
 (device, bf16 autocast, compile) are not part of it. ``paper`` follows the authors' released code
 (reference 1.2-1.11): CogVideoX-2B VAE and 30-layer 1920-wide DiT, 512x1024 planner input,
 256x512 world-model input, d=512 8-layer planner decoder, 256 anchors, M=2048, K=5. ``cpu`` keeps
-every stage and shrinks widths and image sizes so the plan forward fits 30 ms on 2 CPU cores.
+every stage and shrinks widths and image sizes, so that the service can plan in real time on a CPU
+(its latency budget and the measurements are in the documentation).
 """
 
 from __future__ import annotations
@@ -185,12 +186,12 @@ def paper_config() -> WorldDriveConfig:
 
 
 def cpu_config() -> WorldDriveConfig:
-    """Every stage of the paper, sized for a 30 ms plan forward on 2 CPU cores."""
+    """Every stage of the paper, narrowed so that planning fits the service's CPU latency budget."""
     return WorldDriveConfig(
         preset="cpu",
         planner_image_size=(64, 128),
         world_model_image_size=(64, 128),
-        # The full-resolution stage dominates the encode: 4 channels there instead of 8 cut it by a third.
+        # The full-resolution stage dominates the encode's cost, so it gets the fewest channels.
         vae_block_out_channels=(4, 8, 16, 16),
         vae_layers_per_block=1,
         vae_norm_num_groups=4,

@@ -42,8 +42,8 @@ class FutureAwareRewarder(nn.Module):
         d = config.planner_dim
         self.latent_size = config.world_model_latent_size
         # 0. Per-feature standardisation of the candidate tokens e_k (saved, not learnt; identity until
-        #    fitted). The frozen trajectory encoder's tokens share a large common part (norm ~66) and
-        #    differ between candidates by ~4; read raw, the rewarder did not learn to rank (README).
+        #    fitted). The frozen trajectory encoder's tokens share a large common part and differ
+        #    between candidates by a small fraction of it; read raw, the rewarder did not learn to rank.
         self.register_buffer("candidate_mean", torch.zeros(d))
         self.register_buffer("candidate_std", torch.ones(d))
         # 1. Future-scene queries with positions over the world-model latent grid.

@@ -138,8 +138,8 @@ class CogVideoXVAE(nn.Module):
         if num_frames != NUM_HISTORY_FRAMES:
             raise ValueError(f"expected {NUM_HISTORY_FRAMES} history frames, got {num_frames}")
         if batch == 1 and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
-            # oneDNN's fp32 Conv3d takes a slow path at batch 1 on this CPU: encoding the row twice
-            # costs less (measured 21.8 ms for one row, 16.7 ms for two, 1 thread). Same values.
+            # oneDNN's fp32 Conv3d takes a slower path at batch 1 than at batch 2 on CPU, so a single
+            # row is encoded as two identical rows and the first is kept. Same values.
             return self.encode_history(frames.expand(2, -1, -1, -1, -1), sample, generator)[:1]
         padding_moments, padding_cache = self._padding_state(frames)
         cache = _map_cache(padding_cache, lambda t: t.expand(batch, *t.shape[1:]))

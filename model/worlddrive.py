@@ -60,10 +60,11 @@ def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
 
 
 def fast_bf16(device: torch.device) -> bool:
-    """Whether bf16 autocast speeds up planning on ``device``: on CUDA, and on CPUs with native bf16
-    matrix instructions, AMX tiles or AVX512-BF16 (cpu preset, 1 thread, TorchScript, batch 1 / 8:
-    a 2-core Xeon with AMX 14 vs 19 ms / 57 vs 87 ms; a 2-core EPYC with AVX512-BF16 12.3 vs
-    22.5 ms at batch 1, 37.6 vs 51.3 ms at batch 4). Elsewhere bf16 is emulated and slower."""
+    """Whether bf16 autocast speeds up planning on ``device``.
+
+    True on CUDA, and on CPUs with native bf16 matrix instructions (AMX tiles or AVX512-BF16), where
+    bf16 kernels beat fp32 ones. False on other CPUs: there bf16 is emulated, which is slower than
+    fp32. (The measurements behind the rule are in the documentation.)"""
     if device.type == "cuda":
         return True
     if device.type != "cpu":

@@ -94,8 +94,8 @@ def register(cli) -> None:
         "--no-fid-fvd",
         dest="fid_fvd",
         action="store_false",
-        help="skip FID / FVD (InceptionV3 + I3D on CPU: about 0.5 s per frame and 2 s per clip on a busy "
-        "2-core machine)",
+        help="skip FID / FVD (InceptionV3 features of every frame and I3D features of every clip: the "
+        "slowest part of the report on a CPU)",
     )
     world.add_argument("--seed", type=int, default=0)
     _add_report_arguments(world)

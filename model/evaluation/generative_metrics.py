@@ -57,8 +57,9 @@ def frechet_distance(
 
     As in TTUR / pytorch-fid: when the product's square root is not finite, ``eps * I`` is added to
     both covariances; an imaginary part above 1e-3 on the diagonal raises, a smaller one is dropped.
-    sqrtm of a 2048 x 2048 matrix takes about a minute on a busy 2-core CPU: :func:`frechet_distance_
-    from_features` gives the same number exactly and fast when there are fewer samples than dims.
+    sqrtm is cubic in the feature dimension, so for 2048-d features it is slow: when there are fewer
+    samples than dims, :func:`frechet_distance_from_features` gives the same number exactly with work
+    that grows with the sample count instead.
     """
     mu1, mu2 = np.atleast_1d(mu1).astype(np.float64), np.atleast_1d(mu2).astype(np.float64)
     sigma1, sigma2 = np.atleast_2d(sigma1).astype(np.float64), np.atleast_2d(sigma2).astype(np.float64)

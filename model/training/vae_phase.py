@@ -3,9 +3,10 @@
 The ``paper`` preset uses CogVideoX-2B's pretrained VAE frozen (the paper's 'VAE pretrain'); the
 ``cpu`` preset's narrow VAE has no pretrained weights, so it is trained here first. Data: 9-frame
 clips at 0.5 s spacing cut from the 13-frame timeline [history; future] of the cache (expert or
-counterfactual future, so the VAE sees the views every trajectory leads to). On a 2-core CPU a
-full 9-frame 64x128 clip costs about a second per step, so ``crop`` (a random 8-pixel-aligned
-window; the VAE is fully convolutional) trades fidelity to the deployed shape for steps. (Clips
+counterfactual future, so the VAE sees the views every trajectory leads to). A full 9-frame clip at
+the deployed size makes every step expensive on a CPU, so ``crop`` (a random 8-pixel-aligned
+window; the VAE is fully convolutional) trades fidelity to the deployed shape for more steps in the
+same time. (Clips
 stay 9 frames: CogVideoX decodes 3 latent frames to 9 but 2 to 8, so shorter clips do not
 round-trip.) Loss: L1 + MSE reconstruction of the clip through the posterior sample, plus
 ``kl_weight`` x KL(q || N(0, I)).
