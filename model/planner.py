@@ -1,4 +1,6 @@
-"""The multi-modal planner (paper 3.3, reference 1.10) and its loss L_plan.
+"""The multi-modal planner (paper Sec. 3.2) and its loss L_plan (Sec. 3.4, supplementary).
+
+Shapes as ``TrajWorldPlanner`` in the authors' ``navsim/agents/worlddrive/worlddrive_planner.py``.
 
 Visual tokens: adapted history latents -> last latent frame duplicated on channels (the DiT's
 [noisy | condition] slots) -> the DiT patch conv (frozen copy) -> 1x1-conv Mlp -> N tokens of width
@@ -44,7 +46,8 @@ class PlannerOutput:
 
 
 def planner_scores(imitation_logits: torch.Tensor, sim_logits: torch.Tensor) -> tuple[torch.Tensor, dict]:
-    """The log-sum score S (paper eq. for stage 1; WoTE) and its sub-scores.
+    """The log-sum score S (the paper's r_plan, supplementary 'Multi-modal Trajectory Planner'; WoTE)
+    and its sub-scores.
 
     Notation: p_im = softmax over anchors of the imitation logits; NC, DAC, TTC, C, EP = sigmoid of
     the simulation logits; S = 0.1 log p_im + 0.5 log NC + 0.5 log DAC + log(5 TTC + 2 C + 5 EP).
@@ -102,7 +105,8 @@ class MultiModalPlanner(nn.Module):
     def inherit(
         self, trajectory_encoder: TrajectoryEncoder, patch_proj: nn.Conv2d, condition_proj: nn.Linear
     ) -> None:
-        """Copy the world model's encoders and DiT projections in (reference 1.10 initialisation)."""
+        """Copy the world model's encoders and DiT projections in (the authors'
+        ``initialize(from_world_model=True)`` of ``worlddrive_planner.py``)."""
         self.trajectory_encoder.load_state_dict(trajectory_encoder.state_dict())
         self.wm_proj.load_state_dict(patch_proj.state_dict())
         self.traj_wm_proj.load_state_dict(condition_proj.state_dict())
@@ -194,7 +198,11 @@ def select_top_k(output: PlannerOutput, anchors: torch.Tensor, k: int) -> TopK:
 def planner_loss(
     output: PlannerOutput, anchors: torch.Tensor, expert: torch.Tensor, sim_targets: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """L_plan (reference 1.10): soft-target CE + 20 * L1 offset + 5 * BCE on the sim heads.
+    """L_plan: soft-target CE + 20 * L1 offset + 5 * BCE on the sim heads.
+
+    As ``forward_traj`` in the authors' ``navsim/agents/worlddrive/worlddrive_agent.py``, with the
+    offset weight 20 of their ``scripts/training/run_worlddrive_planner.sh``.
+
 
     Notation: d_i = ||a_i - tau_gt|| (the vocabulary's 24-d L2); p = softmax(-d); CE = -sum p log
     softmax(cls); offset L1 on the nearest anchor i* = argmin d: |delta_i* - (tau_gt - a_i*)|;

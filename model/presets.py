@@ -2,7 +2,8 @@
 
 A :class:`WorldDriveConfig` is the architecture (it is what ``config.json`` stores); runtime knobs
 (device, bf16 autocast, compile) are not part of it. ``paper`` follows the authors' released code
-(reference 1.2-1.11): CogVideoX-2B VAE and 30-layer 1920-wide DiT, 512x1024 planner input,
+(``navsim/agents/worlddrive/`` and ``ta_dwm/config/ta_dwm_navsim.py``): CogVideoX-2B VAE and
+30-layer 1920-wide DiT, 512x1024 planner input,
 256x512 world-model input, d=512 8-layer planner decoder, 256 anchors, M=2048, K=5. ``cpu`` keeps
 every stage and shrinks widths and image sizes, so that the service can plan in real time on a CPU
 (its latency budget and the measurements are in the documentation).
@@ -158,7 +159,7 @@ class WorldDriveConfig:
 
 
 def paper_config() -> WorldDriveConfig:
-    """The authors' shapes (reference 1.2-1.11)."""
+    """The authors' shapes (their ``navsim/agents/worlddrive/`` and ``ta_dwm/config/ta_dwm_navsim.py``)."""
     return WorldDriveConfig(
         preset="paper",
         planner_image_size=(512, 1024),

@@ -1,4 +1,6 @@
-"""The Future-aware Rewarder (paper 3.4, reference 1.11) and its losses L_align and L_reward.
+"""The Future-aware Rewarder (paper Sec. 3.3) and its losses L_align and L_reward (Sec. 3.4).
+
+Shapes as ``TrajWorldRefiner`` in the authors' ``navsim/agents/worlddrive/worlddrive_refiner.py``.
 
 The candidate tokens e_k are first standardised per feature with statistics of the training
 candidates (buffers fitted by the rewarder phase; identity in a checkpoint that predates them).
@@ -6,8 +8,9 @@ M learnable future-scene queries (one per world-model latent pixel, with 2D sin-
 decode, for each candidate k, over memory [planner visual tokens; e_k] into a future scene latent
 F_k (B, K, M, d). ``latent_proj`` maps F_k into the world model's latent space (16 channels, for
 distillation, L_align). A trajectory decoder with e_k as its one query reads F_k; g_k = h_k +
-mean(F_k); an MLP gives the scalar reward r_k. The plan is argmax_k r_k. The authors build three
-reward heads and use only the first (reference 1.14 #4); we build the one that is used.
+mean(F_k); an MLP gives the scalar reward r_k. The plan is argmax_k r_k. The authors'
+``worlddrive_refiner.py`` builds three reward heads but uses and trains only the first (the other two,
+named NC and DAC, get no loss); we build the one that is used.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from torch import nn
 from model.layers import TransformerDecoder, head, init_normal, sincos_2d
 from model.presets import LATENT_CHANNELS, WorldDriveConfig
 
-# Bradley-Terry pair selection (reference 1.11): PDMS margin and the hard-pair weight.
+# Bradley-Terry pair selection (``PairwiseRankingLoss`` in the authors'
+# navsim/agents/worlddrive/worlddrive_agent.py): PDMS margin and the hard-pair weight.
 PAIR_MARGIN = 0.0005
 HARD_PAIR_WEIGHT = 5.0
 HARD_LOW_PDMS = 0.6
@@ -113,7 +117,8 @@ def alignment_loss(predicted: torch.Tensor, world_model_latents: torch.Tensor) -
     """L_align: MSE between latent_proj(F_k) (B, K, 16, h, w) and the stop-gradient TA-DiT target.
 
     The target is the frozen world model's generated future latents (B, K, 3, 16, h, w) for each
-    candidate, averaged over the 3 future frames (reference 1.11), or already averaged (B, K, 16, h, w).
+    candidate, averaged over the 3 future frames (as the authors' ``forward_wm``), or already averaged
+    (B, K, 16, h, w).
     """
     target = world_model_latents.detach().float()
     if target.dim() == predicted.dim() + 1:
@@ -122,7 +127,7 @@ def alignment_loss(predicted: torch.Tensor, world_model_latents: torch.Tensor) -
 
 
 def reward_loss(rewards: torch.Tensor, pdms: torch.Tensor) -> torch.Tensor:
-    """L_reward, Bradley-Terry over preference pairs (reference 1.11).
+    """L_reward, Bradley-Terry over preference pairs (paper Sec. 3.4; the authors' ``PairwiseRankingLoss``).
 
     Notation: for every ordered pair (i, j) of a row's candidates with PDMS_i - PDMS_j > 0.0005,
     the term is -w_ij log sigmoid(r_i - r_j), w_ij = 5 if PDMS_j < 0.6 or PDMS_j > 0.98 else 1;

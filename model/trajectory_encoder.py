@@ -1,4 +1,6 @@
-"""Multi-modal trajectory encoder (reference 1.5): c = E_a(norm(V_K)) + E_o(Y - V_K).
+"""Multi-modal trajectory encoder (paper Sec. 3.1, Eq. 1): c = E_a(norm(V_K)) + E_o(Y - V_K).
+
+Shapes as ``TrajEncoder`` in the authors' ``navsim/agents/worlddrive/worlddrive_planner.py``.
 
 E_a encodes a normalised anchor and E_o a raw offset, both Mlp(24 -> hidden -> dim, GELU, LN).
 A trajectory Y becomes K tokens from its K nearest anchors (the one distance of

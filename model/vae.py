@@ -1,6 +1,7 @@
 """The frozen CogVideoX 3D causal VAE (diffusers ``AutoencoderKLCogVideoX``) as WorldDrive uses it.
 
-History (reference 1.1-1.2): the 4 history frames (t = -1.5 .. 0 s) are prefixed with 4 all-zero
+History (as the authors' ``navsim/agents/worlddrive/worlddrive_features.py`` prepares it): the 4
+history frames (t = -1.5 .. 0 s) are prefixed with 4 all-zero
 frames into an 8-frame clip, which encodes to 2 latent frames. We encode that clip as two causal
 chunks of 4 frames joined by CogVideoX's conv cache: exactly ``vae.encode(clip)`` with
 ``num_sample_frames_batch_size = 4`` (see :meth:`CogVideoXVAE.encode_history_reference`). The first

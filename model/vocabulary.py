@@ -1,13 +1,15 @@
 """Trajectory vocabulary: k-means anchors over (N, 8, 3) ego-frame trajectories.
 
 Every nearest-anchor question in WorldDrive uses ONE distance, :func:`anchor_distances`: the L2 norm
-of the flattened 24-d difference (x, y, heading of all 8 poses). The authors' code uses two (the
-endpoint distance in TA-DWM training, a summed xy ADE in the agent; reference 1.5 and 1.14 #2); we
-use the planner's imitation/offset distance (reference 1.10) everywhere: for the planner's soft
-targets and offset targets and for picking the top-K anchors of a trajectory token.
+of the flattened 24-d difference (x, y, heading of all 8 poses). The authors' code is inconsistent
+here and uses two: ``get_traj_indices_offset`` in ``ta_dwm/models/traj_enc_navsim.py`` (TA-DWM
+training) takes the distance of the last pose (x, y, heading), the one in
+``navsim/agents/worlddrive/worlddrive_planner.py`` (the agent) the sum of the xy distances over the 8
+poses. We use the planner's imitation/offset distance (``worlddrive_planner.py``) everywhere: for the
+planner's soft targets and offset targets and for picking the top-K anchors of a trajectory token.
 
-Normalisation (``norm_odo``, reference 1.4) maps x, y, heading to about [-1, 1]; it applies to
-anchors only, offsets stay in metres/radians.
+Normalisation (``norm_odo`` of the authors' ``worlddrive_planner.py``) maps x, y, heading to about
+[-1, 1]; it applies to anchors only, offsets stay in metres/radians.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from model.types import NUM_POSES, POSE_INTERVAL_S
 
 DEFAULT_NUM_ANCHORS = 256
-# norm_odo (reference 1.4): value_n = 2 (value - low) / span - 1.
+# norm_odo (the authors' worlddrive_planner.py): value_n = 2 (value - low) / span - 1.
 NORM_LOW = (-1.57, -19.68, -1.67)
 NORM_SPAN = (66.74, 42.0, 3.53)
 

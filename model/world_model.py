@@ -1,4 +1,4 @@
-"""TA-DiT, the trajectory-aware driving world model (reference 1.6-1.8).
+"""TA-DiT, the trajectory-aware driving world model (paper Sec. 3.1).
 
 diffusers' ``CogVideoXTransformer3DModel`` with the K trajectory tokens in place of T5 text tokens
 (``encoder_hidden_states``, ``text_embed_dim`` = trajectory width, ``max_text_seq_length`` = K;
@@ -6,7 +6,8 @@ they join the video tokens in full self-attention) and CogVideoX-I2V style condi
 adapted clean history latents, zero-padded in time to 5 frames, are concatenated on channels with
 the noisy 5-frame latents (``in_channels`` 32). v-prediction with CogVideoX's DPM or DDIM
 scheduler (zero terminal SNR, trailing spacing); the 3 output frames after the 2 history frames are
-the future latents (0.5 .. 4.5 s).
+the future latents (0.5 .. 4.5 s). The authors' ``ta_dwm/models/cogvideox.py`` and
+``navsim/agents/worlddrive/worlddrive_generator.py`` build the same.
 """
 
 from __future__ import annotations
@@ -190,7 +191,12 @@ def world_model_loss(
     tokens: torch.Tensor,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """L_world (reference 1.8): v-prediction trained through its x0 estimate, future frames only.
+    """L_world: v-prediction trained through its x0 estimate, future frames only.
+
+    The paper (Sec. 3.4) writes L_world as an epsilon-prediction loss; the authors'
+    ``ta_dwm/models/diffusion.py`` trains CogVideoX's v-prediction through its x0 estimate instead,
+    which is what this follows.
+
 
     Notation: x0 = [history; future] latents (B, 5, 16, h, w); t ~ U{0..T-1}; z_t = add_noise(x0, e, t);
     v = DiT(z_t, cond, c, t); x0_hat = sqrt(a_t) z_t - sqrt(1 - a_t) v;
@@ -217,11 +223,12 @@ def world_model_loss(
 def adapt_cogvideox_state_dict(
     source: dict[str, torch.Tensor], target: dict[str, torch.Tensor]
 ) -> dict[str, torch.Tensor]:
-    """Fit CogVideoX-2B transformer weights to TA-DiT (reference 1.6): same-named tensors whose
-    shapes differ are zero-padded or truncated per axis (patch conv in-channels 16 -> 32, extra
-    channels zero; trajectory projection 4096 -> width by truncating columns). The optional
-    trajectory input of the timestep embedding (``dit_trajectory_adaln``), which CogVideoX lacks,
-    starts at zero."""
+    """Fit CogVideoX-2B transformer weights to TA-DiT, as the authors' ``ta_dwm/utils/running.py``.
+
+    Same-named tensors whose shapes differ are zero-padded or truncated per axis (patch conv
+    in-channels 16 -> 32, extra channels zero; trajectory projection 4096 -> width by truncating
+    columns). The optional trajectory input of the timestep embedding (``dit_trajectory_adaln``),
+    which CogVideoX lacks, starts at zero."""
     fitted = {}
     for name, value in target.items():
         if name == TRAJECTORY_EMBEDDING_WEIGHT and name not in source:

@@ -9,9 +9,12 @@ Sub-modules, for the training phases of the curriculum:
 - ``rewarder``: trained with :func:`model.rewarder.reward_loss` and
   :func:`model.rewarder.alignment_loss` against ``world_model_targets`` (frozen TA-DiT, one step).
 
-One trajectory encoder per role (reference 1.14 #3): the world model conditions on its own
-``trajectory_encoder``; the planner's queries and the rewarder's candidate tokens e_k use the
-planner's frozen copy (equal to the world model's at inheritance).
+One trajectory encoder per role: the world model conditions on its own ``trajectory_encoder``; the
+planner's queries and the rewarder's candidate tokens e_k use the planner's frozen copy (equal to
+the world model's at inheritance). The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
+is inconsistent here: its rewarder embeds candidates with the planner's trajectory encoder
+(``trajencoder``) in training but with the low-resolution world model's (``trajencoder_wm``) at
+evaluation.
 """
 
 from __future__ import annotations
@@ -305,7 +308,8 @@ class WorldDrive(nn.Module):
     def prepare_frames(images: Sequence[np.ndarray], size: tuple[int, int]) -> torch.Tensor:
         """4 RGB uint8 (H, W, 3) arrays, oldest first -> (4, 3, H', W') float32 in [-1, 1] at ``size``.
 
-        Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1 (reference 1.1).
+        Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1, as the authors'
+        ``navsim/agents/worlddrive/worlddrive_features.py``.
         """
         if len(images) != NUM_HISTORY_FRAMES:
             raise InvalidInputError(
@@ -486,7 +490,8 @@ class WorldDrive(nn.Module):
         """L_align targets: the frozen TA-DiT's 1-step future latents for each candidate, time-averaged.
 
         low_frames (B, 4, 3, Hw, Ww) at world-model size; candidates (B, K, 8, 3) -> (B, K, 16, h, w).
-        All K candidates of a row share that row's noise (reference 1.11).
+        All K candidates of a row share that row's noise (as ``forward_wm`` in the authors'
+        ``navsim/agents/worlddrive/worlddrive_agent.py``).
         """
         batch, num_candidates = candidates.shape[:2]
         adapted = self.encode_history(low_frames.to(self.device))

@@ -1,4 +1,4 @@
-"""Load real NAVSIM / OpenScene v1.1 data into ``DrivingSample`` (reference 3.3).
+"""Load real NAVSIM / OpenScene v1.1 data into ``DrivingSample`` (OpenScene's on-disk layout).
 
 On disk::
 
@@ -74,7 +74,7 @@ class ImageFileCamera:
             if bgr is None:
                 raise ValueError(f"cannot read image {path}")
             if bgr.shape[0] == 1080:
-                bgr = bgr[28:-28]  # WorldDrive's crop to 1024 rows (reference 3.3)
+                bgr = bgr[28:-28]  # crop to 1024 rows, as the authors' worlddrive_features.py
             images.append(cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)[..., ::-1])
         return np.stack(images)
 

@@ -1,4 +1,6 @@
-"""nuScenes open-loop planning metrics, SparseDrive protocol (reference 4): L2 and collision rate.
+"""nuScenes open-loop planning metrics, SparseDrive protocol: L2 and collision rate.
+
+As SparseDrive's ``projects/mmdet3d_plugin/datasets/evaluation/planning/planning_eval.py``.
 
 Trajectories are 6 (x, y) points at 0.5 s (3 s). Samples whose ground-truth future is incomplete
 are skipped. Per-step values are averaged over samples; the value at horizon T is the mean of the

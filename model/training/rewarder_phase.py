@@ -1,4 +1,5 @@
-"""Phase 3: the Future-aware Rewarder (paper 3.4; supplementary 'Future-aware Rewarder').
+"""Phase 3: the Future-aware Rewarder (paper Sec. 3.3, its losses Sec. 3.4; supplementary
+'Future-aware Rewarder').
 
 Candidates come from the frozen planner: its top-16 anchors by the score S, as anchor + predicted
 offset, each PDM-scored against the true scene. Seven are kept per row: the top-1, the 3
@@ -6,7 +7,8 @@ lowest-PDMS and 3 drawn at random from the rest (``sampling="paper"``); or, as a
 served top-5 that the rewarder chooses among at inference and the 2 lowest-PDMS of the rest
 (``sampling="served"``). Targets: true PDMS (the Bradley-Terry oracle,
 L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
-(time-averaged; all candidates of a row share one noise draw, reference 1.11). Both are computed
+(time-averaged; all candidates of a row share one noise draw, as ``forward_wm`` in the authors'
+``navsim/agents/worlddrive/worlddrive_agent.py``). Both are computed
 once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
 The rewarder's candidate-token standardisation is fitted on these candidates first. Loss = L_reward
 + ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with

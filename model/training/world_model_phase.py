@@ -1,4 +1,4 @@
-"""Phase 1: TA-DWM, the trajectory-aware world model (paper 3.4, L_world).
+"""Phase 1: TA-DWM, the trajectory-aware world model (paper Sec. 3.4, L_world).
 
 Trains the visual adapter, the world model's trajectory encoder and the TA-DiT together with
 :func:`model.world_model.world_model_loss`: history latents (through the adapter) and trajectory

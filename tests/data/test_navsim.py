@@ -1,4 +1,4 @@
-"""NAVSIM/OpenScene loader, on fixture logs written here in the on-disk format (reference 3.3)."""
+"""NAVSIM/OpenScene loader, on fixture logs written here in OpenScene's on-disk format."""
 
 import pickle
 
