@@ -72,6 +72,8 @@ def planner_scores(imitation_logits: torch.Tensor, sim_logits: torch.Tensor) -> 
 class MultiModalPlanner(nn.Module):
     """Scores the vocabulary's anchors against the scene and regresses an offset for each."""
 
+    anchors: torch.Tensor  # (N, 8, 3) buffer: the vocabulary
+
     def __init__(self, config: WorldDriveConfig, anchors: torch.Tensor) -> None:
         super().__init__()
         d = config.planner_dim

@@ -376,12 +376,16 @@ class WorldDrive(nn.Module):
             raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
         ego_status = ego_status.to(self.device, torch.float32)
         graphs = self.plan_graphs
-        traced = graphs is not None and graphs.covers(frames.shape[0])
+        if graphs is not None and not graphs.covers(frames.shape[0]):
+            graphs = None  # this batch size runs eagerly
         start = time.perf_counter()
-        adapted = graphs.encode(frames) if traced else self.encode_history(frames)
+        adapted = graphs.encode(frames) if graphs is not None else self.encode_history(frames)
         self._sync()
         encoded = time.perf_counter()
-        planner_out = graphs.plan(adapted, ego_status) if traced else self.run_planner(adapted, ego_status)
+        if graphs is not None:
+            planner_out = graphs.plan(adapted, ego_status)
+        else:
+            planner_out = self.run_planner(adapted, ego_status)
         top = select_top_k(planner_out, self.anchors, k)
         self._sync()
         planned = time.perf_counter()

@@ -166,7 +166,7 @@ class Path:
             )
         return self._ahead[distance]
 
-    def poses(self, s: np.ndarray) -> np.ndarray:
+    def poses(self, s: np.ndarray | float) -> np.ndarray:
         """(..., 3) poses at arc lengths ``s`` (extrapolated linearly past both ends)."""
         s = np.asarray(s, dtype=np.float64)
         clipped = np.clip(s, 0.0, self.length)
@@ -178,7 +178,7 @@ class Path:
         y = y + beyond * np.sin(heading)
         return np.stack([x, y, heading], -1)
 
-    def curvature_at(self, s: np.ndarray) -> np.ndarray:
+    def curvature_at(self, s: np.ndarray | float) -> np.ndarray:
         return np.interp(np.asarray(s, dtype=np.float64), self.s, self.curvature, left=0.0, right=0.0)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

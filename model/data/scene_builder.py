@@ -17,6 +17,7 @@ samples of a split are a pure function of their seeds: reordering draws here cha
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from model.data.agents import DT_S, AgentTracks, IDMParams, PathRun, Vehicle, simulate_path
 from model.data.geometry import Path, poses_to_local, rotation, to_local
@@ -81,7 +82,7 @@ class Traffic:
         self.by_path: dict[str, list[Vehicle]] = {}
         self.meta: dict[str, dict] = {}
 
-    def add(self, path_id: str, vehicle: Vehicle, kind: str, size, color) -> None:
+    def add(self, path_id: str, vehicle: Vehicle, kind: str, size: ArrayLike, color: np.ndarray) -> None:
         """Put ``vehicle`` on path ``path_id``."""
         self.by_path.setdefault(path_id, []).append(vehicle)
         self.meta[vehicle.name] = {

@@ -19,12 +19,19 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from model.evaluation.runner import PlannerReport
+    from worlddrive.cli import CommandLine  # the caller: worlddrive.cli.build_cli
 
 # The shipped checkpoint (what ``worlddrive train all`` writes by default).
 DEFAULT_CHECKPOINT = "checkpoints/worlddrive-cpu"
 
 
-def register(cli) -> None:
+def register(cli: CommandLine) -> None:
     parser = cli.add_command(
         "baselines",
         "PDM-score (NAVSIM v1) or EPDMS-score (NAVSIM v2) the baseline planners (expert, constant "
@@ -162,6 +169,7 @@ def _baselines(args: argparse.Namespace) -> int:
     samples = list(iter_split(args.split, args.samples))
     generate_s = time.perf_counter() - t0
     columns = None
+    reports: Sequence[PlannerReport]
     if args.metric == "epdms":
         from model.evaluation.epdms import EPDMS_COLUMNS, evaluate_baselines_epdms
 
@@ -231,7 +239,12 @@ def _bench_data(args: argparse.Namespace) -> int:
 
     plans = _arc_plans(args.num_anchors)
     scorer = PDMScorer()
-    timings = {"generate": [], "render_13_frames": [], "score_one": [], "score_batch": []}
+    timings: dict[str, list[float]] = {
+        "generate": [],
+        "render_13_frames": [],
+        "score_one": [],
+        "score_batch": [],
+    }
     for index in range(args.samples):
         t0 = time.perf_counter()
         sample = make_sample(args.split, index)
@@ -359,14 +372,15 @@ def _eval_plan(args: argparse.Namespace) -> int:
         else:
             evaluation = evaluate_model(model, samples, ks, name=name)
         evaluations.append(evaluation)
-    baselines = []
+    baselines: Sequence[PlannerReport] = []
     if not args.no_baselines:
         anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
         if epdms:
             baselines = evaluate_baselines_epdms(anchors, samples, reactive=reactive, two_stage=two_stage)
         else:
             baselines = evaluate(baseline_planners(anchors), samples)
-    reports = [r for e in evaluations for r in e.reports.values()] + baselines
+    reports: list[PlannerReport] = [r for e in evaluations for r in e.reports.values()]
+    reports += baselines
     means = {r.name: r.means()[args.metric] for r in reports}
     main = evaluations[0]
     # what the service runs (k = config.topk); k = 1 is the planner alone
@@ -467,7 +481,7 @@ def _eval_planner_heads(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_json(report: dict, path: str | None) -> None:
+def _write_json(report: dict[str, Any], path: str | None) -> None:
     if path is None:
         return
     target = Path(path)

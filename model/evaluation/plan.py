@@ -21,13 +21,14 @@ choice among the top K.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from model.data.sample import AgentInput, DrivingSample
+from model.evaluation.baselines import Planner
 from model.evaluation.epdms import BatchPlanner, evaluate_epdms
 from model.evaluation.pdm import PDMScorer
 from model.evaluation.runner import TABLE_COLUMNS, PlannerReport
@@ -83,7 +84,9 @@ def evaluate_model_epdms(
     """EPDMS rows of ``model`` on ``samples``: ``planner`` (k = 1) and ``rewarder top-K`` per K > 1."""
     model.eval()
     variants = {"planner": 1, **{f"rewarder top-{k}": k for k in top_ks if k > 1}}
-    planners = [BatchPlanner(f"{name}: {v}", plan_function(model, k)) for v, k in variants.items()]
+    planners: list[Planner] = [
+        BatchPlanner(f"{name}: {v}", plan_function(model, k)) for v, k in variants.items()
+    ]
     reports = evaluate_epdms(planners, samples, reactive=reactive, two_stage=two_stage)
     evaluation = PlanEvaluation(name, dict(zip(variants, reports, strict=True)))
     evaluation.plan_seconds = sum(r.plan_seconds for r in reports)
@@ -159,7 +162,9 @@ def paired_vs_planner(evaluation: PlanEvaluation, key: str = "pdms") -> dict[str
     }
 
 
-def format_reports(reports: list[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS) -> str:
+def format_reports(
+    reports: Sequence[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS
+) -> str:
     """The NAVSIM-style table (sub-scores and PDMS, or ``columns``, in %), with a name column as wide
     as needed."""
     width = max([len("Planner"), *(len(r.name) for r in reports)]) + 2
@@ -172,7 +177,7 @@ def format_reports(reports: list[PlannerReport], columns: tuple[tuple[str, str],
     return "\n".join(lines)
 
 
-def table_rows(reports: list[PlannerReport]) -> list[dict[str, float | str]]:
+def table_rows(reports: Sequence[PlannerReport]) -> list[dict[str, float | str]]:
     """JSON-ready rows: name plus sub-scores and PDMS (or EPDMS) as fractions."""
     return [{"planner": r.name, **r.means()} for r in reports]
 

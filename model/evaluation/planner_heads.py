@@ -20,6 +20,7 @@ next to the best anchor's.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -85,7 +86,7 @@ def _auc(positive: np.ndarray, predicted: np.ndarray) -> float | None:
     return float(roc_auc_score(positive, predicted))
 
 
-def diagnose_heads(inputs: HeadInputs) -> dict:
+def diagnose_heads(inputs: HeadInputs) -> dict[str, Any]:
     """The rows and per-head statistics described in the module docstring (PDMS as 0..1 means)."""
     rows_index = np.arange(inputs.true_pdms.shape[0])
 
@@ -118,7 +119,7 @@ def diagnose_heads(inputs: HeadInputs) -> dict:
     return {"samples": int(len(rows_index)), "rows": rows, "heads": heads}
 
 
-def format_diagnosis(report: dict, title: str) -> str:
+def format_diagnosis(report: dict[str, Any], title: str) -> str:
     """A text table of :func:`diagnose_heads`'s report (in %)."""
     lines = [title, f"{'top-1 anchor chosen by':32s} {'PDMS':>6s}", "-" * 39]
     lines += [f"{name:32s} {100 * value:6.2f}" for name, value in report["rows"].items()]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,7 +62,9 @@ def evaluate(
     return reports
 
 
-def format_table(reports: list[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS) -> str:
+def format_table(
+    reports: Sequence[PlannerReport], columns: tuple[tuple[str, str], ...] = TABLE_COLUMNS
+) -> str:
     """A NAVSIM-style table: sub-scores and PDMS (or ``columns``) in percent, averaged over samples."""
     header = f"{'Planner':<20}" + "".join(f"{label:>8}" for _, label in columns)
     lines = [header, "-" * len(header)]

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -96,7 +97,7 @@ def _per_frame(generated: np.ndarray, reference: np.ndarray) -> dict[str, list[f
     }
 
 
-def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) -> dict:
+def own_vs_expert(generated: np.ndarray, own: np.ndarray, expert: np.ndarray) -> dict[str, Any]:
     """Per-sample PSNR of counterfactual videos against their own true future minus against the
     expert's, (B, 9, H, W, 3) each: averaged over the frames, and per frame (the two trajectories
     part with time, so the later frames are where the difference can show)."""
@@ -139,7 +140,7 @@ def evaluate_world_model(
     plot_path: str | Path | None = None,
     batch_size: int = 8,
     fid_fvd: bool = True,
-) -> dict:
+) -> dict[str, Any]:
     """The report described in the module docstring, as a JSON-ready dict."""
     model.eval()
     height, width = model.world_model_image_size
@@ -147,9 +148,9 @@ def evaluate_world_model(
     steps = model.default_simulation_steps if steps is None else steps
     samples = list(iter_split(split, count))
     rng = np.random.default_rng([seed, 11])
-    generated = {"expert": [], "counterfactual": []}
-    truth = {"expert": [], "counterfactual": []}
-    reconstructed = []
+    generated: dict[str, list[np.ndarray]] = {"expert": [], "counterfactual": []}
+    truth: dict[str, list[np.ndarray]] = {"expert": [], "counterfactual": []}
+    reconstructed: list[np.ndarray] = []
     pairs_cos, pairs_dist = [], []
     swap_errors: list[dict[str, np.ndarray]] = []
     for start in range(0, len(samples), batch_size):
@@ -172,15 +173,9 @@ def evaluate_world_model(
             truth[name].append(np.stack(views))
         with torch.inference_mode():
             expert_latents = model.vae.encode_video(frames_to_tensor(truth["expert"][-1]).to(model.device))
-            round_trip = model.vae.decode(expert_latents)
+            decoded = model.vae.decode(expert_latents)
         reconstructed.append(
-            ((round_trip + 1) * 127.5)
-            .round()
-            .clamp(0, 255)
-            .to(torch.uint8)
-            .permute(0, 1, 3, 4, 2)
-            .cpu()
-            .numpy()
+            ((decoded + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
         )
         swap_errors.append(
             trajectory_swap_errors(
@@ -207,7 +202,7 @@ def evaluate_world_model(
     gen = {name: np.concatenate(v) for name, v in generated.items()}
     true = {name: np.concatenate(v) for name, v in truth.items()}
     round_trip = np.concatenate(reconstructed)
-    report = {
+    report: dict[str, Any] = {
         "split": split,
         "samples": len(samples),
         "steps": steps,
@@ -287,7 +282,7 @@ def trajectory_swap_errors(
             for name, plans in (("own", cf_plans), ("swapped", expert_plans))
         }
         generators = [torch.Generator().manual_seed(int(seed)) for seed in seeds]
-        errors = {"own": [], "swapped": []}
+        errors: dict[str, list[np.ndarray]] = {"own": [], "swapped": []}
         for t in SWAP_TIMESTEPS:
             noise = torch.stack([torch.randn(target.shape[1:], generator=g) for g in generators])
             timesteps = torch.full((len(target),), t, device=model.device)
@@ -319,7 +314,7 @@ def _swap_report(chunks: list[dict[str, np.ndarray]]) -> dict:
     return {"samples": len(between), "true_futures_mse": float(between.mean()), "timesteps": rows}
 
 
-def fid_fvd_report(comparisons: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:
+def fid_fvd_report(comparisons: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, Any]:
     """FID (frames) and FVD (clips) per comparison ``name: (generated, true)``, each (B, T, H, W, 3)
     uint8; features of an array used twice are computed once. A distance needs >= 2 of each."""
     started = time.perf_counter()
@@ -380,7 +375,7 @@ def _plot(distances: np.ndarray, cosines: np.ndarray, path: Path) -> Path:
     return path
 
 
-def format_report(report: dict) -> str:
+def format_report(report: dict[str, Any]) -> str:
     """A plain-text table of the report."""
     lines = [
         f"World model on {report['samples']} {report['split']} samples, {report['steps']} sampling steps, "

@@ -10,14 +10,18 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
 from model.evaluation.cli import DEFAULT_CHECKPOINT
 from model.training.schedule import PHASE_HELP, PHASES, phase_defaults
 
+if TYPE_CHECKING:
+    from worlddrive.cli import CommandLine  # the caller: worlddrive.cli.build_cli
+
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
 
-def register(cli) -> None:
+def register(cli: CommandLine) -> None:
     defaults = phase_defaults()
     for phase, help_text in PHASE_HELP.items():
         parser = cli.add_command(phase, help_text, _train_phase(phase), group="train")
