@@ -1,6 +1,7 @@
 """The frozen CogVideoX 3D causal VAE (diffusers ``AutoencoderKLCogVideoX``) as WorldDrive uses it.
 
-History (reference 1.1-1.2): the 4 history frames (t = -1.5 .. 0 s) are prefixed with 4 all-zero
+History (as the authors' ``navsim/agents/worlddrive/worlddrive_features.py`` prepares it): the 4
+history frames (t = -1.5 .. 0 s) are prefixed with 4 all-zero
 frames into an 8-frame clip, which encodes to 2 latent frames. We encode that clip as two causal
 chunks of 4 frames joined by CogVideoX's conv cache: exactly ``vae.encode(clip)`` with
 ``num_sample_frames_batch_size = 4`` (see :meth:`CogVideoXVAE.encode_history_reference`). The first
@@ -22,6 +23,7 @@ from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from diffusers import AutoencoderKLCogVideoX
 from torch import nn
@@ -30,6 +32,16 @@ from model.presets import LATENT_CHANNELS, NUM_PADDING_FRAMES, TEMPORAL_COMPRESS
 from model.types import NUM_HISTORY_FRAMES
 
 HISTORY_CHUNK_FRAMES = NUM_PADDING_FRAMES  # frames per causal encoder chunk
+
+
+def frames_to_tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """uint8 video frames (B, T, H, W, 3) -> the VAE's float32 input (B, T, 3, H, W) in [-1, 1].
+
+    x * (2 / 255) - 1, the same mapping as ``WorldDrive.prepare_frames`` (without its resize), for
+    frames already at the VAE's size (the training caches, rendered futures).
+    """
+    tensor = frames if isinstance(frames, torch.Tensor) else torch.from_numpy(np.array(frames))
+    return tensor.permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0
 
 
 def build_cogvideox_vae(config: WorldDriveConfig) -> AutoencoderKLCogVideoX:
@@ -127,8 +139,8 @@ class CogVideoXVAE(nn.Module):
         if num_frames != NUM_HISTORY_FRAMES:
             raise ValueError(f"expected {NUM_HISTORY_FRAMES} history frames, got {num_frames}")
         if batch == 1 and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
-            # oneDNN's fp32 Conv3d takes a slow path at batch 1 on this CPU: encoding the row twice
-            # costs less (measured 21.8 ms for one row, 16.7 ms for two, 1 thread). Same values.
+            # oneDNN's fp32 Conv3d takes a slower path at batch 1 than at batch 2 on CPU, so a single
+            # row is encoded as two identical rows and the first is kept. Same values.
             return self.encode_history(frames.expand(2, -1, -1, -1, -1), sample, generator)[:1]
         padding_moments, padding_cache = self._padding_state(frames)
         cache = _map_cache(padding_cache, lambda t: t.expand(batch, *t.shape[1:]))

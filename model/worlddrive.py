@@ -9,9 +9,12 @@ Sub-modules, for the training phases of the curriculum:
 - ``rewarder``: trained with :func:`model.rewarder.reward_loss` and
   :func:`model.rewarder.alignment_loss` against ``world_model_targets`` (frozen TA-DiT, one step).
 
-One trajectory encoder per role (reference 1.14 #3): the world model conditions on its own
-``trajectory_encoder``; the planner's queries and the rewarder's candidate tokens e_k use the
-planner's frozen copy (equal to the world model's at inheritance).
+One trajectory encoder per role: the world model conditions on its own ``trajectory_encoder``; the
+planner's queries and the rewarder's candidate tokens e_k use the planner's frozen copy (equal to
+the world model's at inheritance). The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
+is inconsistent here: its rewarder embeds candidates with the planner's trajectory encoder
+(``trajencoder``) in training but with the low-resolution world model's (``trajencoder_wm``) at
+evaluation.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -59,10 +63,11 @@ def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
 
 
 def fast_bf16(device: torch.device) -> bool:
-    """Whether bf16 autocast speeds up planning on ``device``: on CUDA, and on CPUs with native bf16
-    matrix instructions, AMX tiles or AVX512-BF16 (cpu preset, 1 thread, TorchScript, batch 1 / 8:
-    a 2-core Xeon with AMX 14 vs 19 ms / 57 vs 87 ms; a 2-core EPYC with AVX512-BF16 12.3 vs
-    22.5 ms at batch 1, 37.6 vs 51.3 ms at batch 4). Elsewhere bf16 is emulated and slower."""
+    """Whether bf16 autocast speeds up planning on ``device``.
+
+    True on CUDA, and on CPUs with native bf16 matrix instructions (AMX tiles or AVX512-BF16), where
+    bf16 kernels beat fp32 ones. False on other CPUs: there bf16 is emulated, which is slower than
+    fp32. (The measurements behind the rule are in the documentation.)"""
     if device.type == "cuda":
         return True
     if device.type != "cpu":
@@ -303,10 +308,9 @@ class WorldDrive(nn.Module):
     def prepare_frames(images: Sequence[np.ndarray], size: tuple[int, int]) -> torch.Tensor:
         """4 RGB uint8 (H, W, 3) arrays, oldest first -> (4, 3, H', W') float32 in [-1, 1] at ``size``.
 
-        Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1 (reference 1.1).
+        Resized with OpenCV (bilinear, as the authors' ``cv2.resize``); x / 255 * 2 - 1, as the authors'
+        ``navsim/agents/worlddrive/worlddrive_features.py``.
         """
-        import cv2
-
         if len(images) != NUM_HISTORY_FRAMES:
             raise InvalidInputError(
                 "frames", f"expected {NUM_HISTORY_FRAMES} history frames, got {len(images)}"
@@ -372,12 +376,16 @@ class WorldDrive(nn.Module):
             raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
         ego_status = ego_status.to(self.device, torch.float32)
         graphs = self.plan_graphs
-        traced = graphs is not None and graphs.covers(frames.shape[0])
+        if graphs is not None and not graphs.covers(frames.shape[0]):
+            graphs = None  # this batch size runs eagerly
         start = time.perf_counter()
-        adapted = graphs.encode(frames) if traced else self.encode_history(frames)
+        adapted = graphs.encode(frames) if graphs is not None else self.encode_history(frames)
         self._sync()
         encoded = time.perf_counter()
-        planner_out = graphs.plan(adapted, ego_status) if traced else self.run_planner(adapted, ego_status)
+        if graphs is not None:
+            planner_out = graphs.plan(adapted, ego_status)
+        else:
+            planner_out = self.run_planner(adapted, ego_status)
         top = select_top_k(planner_out, self.anchors, k)
         self._sync()
         planned = time.perf_counter()
@@ -486,7 +494,8 @@ class WorldDrive(nn.Module):
         """L_align targets: the frozen TA-DiT's 1-step future latents for each candidate, time-averaged.
 
         low_frames (B, 4, 3, Hw, Ww) at world-model size; candidates (B, K, 8, 3) -> (B, K, 16, h, w).
-        All K candidates of a row share that row's noise (reference 1.11).
+        All K candidates of a row share that row's noise (as ``forward_wm`` in the authors'
+        ``navsim/agents/worlddrive/worlddrive_agent.py``).
         """
         batch, num_candidates = candidates.shape[:2]
         adapted = self.encode_history(low_frames.to(self.device))

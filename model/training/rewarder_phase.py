@@ -1,4 +1,5 @@
-"""Phase 3: the Future-aware Rewarder (paper 3.4; supplementary 'Future-aware Rewarder').
+"""Phase 3: the Future-aware Rewarder (paper Sec. 3.3, its losses Sec. 3.4; supplementary
+'Future-aware Rewarder').
 
 Candidates come from the frozen planner: its top-16 anchors by the score S, as anchor + predicted
 offset, each PDM-scored against the true scene. Seven are kept per row: the top-1, the 3
@@ -6,7 +7,8 @@ lowest-PDMS and 3 drawn at random from the rest (``sampling="paper"``); or, as a
 served top-5 that the rewarder chooses among at inference and the 2 lowest-PDMS of the rest
 (``sampling="served"``). Targets: true PDMS (the Bradley-Terry oracle,
 L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
-(time-averaged; all candidates of a row share one noise draw, reference 1.11). Both are computed
+(time-averaged; all candidates of a row share one noise draw, as ``forward_wm`` in the authors'
+``navsim/agents/worlddrive/worlddrive_agent.py``). Both are computed
 once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
 The rewarder's candidate-token standardisation is fitted on these candidates first. Loss = L_reward
 + ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with
@@ -21,7 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from model.data.generate import make_sample
+from model.evaluation.pdm import PDMScorer
 from model.planner import select_top_k
 from model.rewarder import alignment_loss, reward_loss
 from model.training.frame_cache import FrameCache
@@ -71,9 +76,6 @@ def _init_scorer(split: str) -> None:
 
 
 def _score_pool(job: tuple[int, np.ndarray]) -> np.ndarray:
-    from model.data.generate import make_sample
-    from model.evaluation.pdm import PDMScorer
-
     index, trajectories = job
     sample = make_sample(_SCORER_STATE["split"], index)
     return PDMScorer().score(trajectories.astype(np.float64), sample.scorer_context()).pdms.astype(np.float32)
@@ -96,8 +98,6 @@ def prepare_candidates(
 
     Candidates already there are reused when their count and sampling match, else computed again.
     """
-    from tqdm import tqdm
-
     if sampling not in CANDIDATE_SAMPLINGS:
         raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
     out = Path(out_dir)
