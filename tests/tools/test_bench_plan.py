@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
+from live_server import live_server
 from service_testkit import make_client
 
 from tools.bench.plan import (
@@ -19,10 +18,6 @@ from tools.bench.plan import (
     server_rejections,
 )
 from tools.loadtest.loadgen import LevelResult, Sample, arrival_count
-
-sys.path.insert(0, str(Path(__file__).parents[1]))  # tests/live_server.py
-
-from live_server import live_server  # noqa: E402
 
 
 def level(rate: float, latencies_ms: list[float], status: int = 200) -> LevelResult:
