@@ -17,12 +17,13 @@ from tools.bench.plan import (
     make_target,
     server_rejections,
 )
-from tools.loadtest.loadgen import LevelResult, Sample, arrival_count
+from tools.loadtest.arrivals import arrival_count
+from tools.loadtest.loadgen import EndpointStats, LevelResult, LoadSpec, Sample
 
 
 def level(rate: float, latencies_ms: list[float], status: int = 200) -> LevelResult:
     samples = [Sample(i / rate, i / rate + ms / 1000, status) for i, ms in enumerate(latencies_ms)]
-    return LevelResult(rate, len(latencies_ms) / rate, samples)
+    return LevelResult(LoadSpec(rate, 0.0, len(latencies_ms) / rate), EndpointStats(rate, samples))
 
 
 def test_capacity_search_ramps_to_the_first_miss_then_bisects():
@@ -55,7 +56,7 @@ def test_a_missed_level_is_confirmed_before_the_ramp_ends():
 def test_a_level_with_a_refusal_beyond_the_percentile_fails_the_search():
     search = CapacitySearch(10.0, BenchOptions(confirm_misses=False))
     answers = level(10.0, [20.0] * 196)
-    answers.samples += level(10.0, [1.0] * 4, status=503).samples  # 2 % refused: p99 is a miss
+    answers.plan.samples += level(10.0, [1.0] * 4, status=503).plan.samples  # 2 % refused: p99 is a miss
     assert search.record(answers)["meets_slo"] is False
     assert search.capacity == 0.0 and search.rate == 10.0 / 1.6
 

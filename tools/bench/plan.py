@@ -10,7 +10,10 @@ so on a shared CPU whose load drifts both see the same conditions. For each serv
 3. half capacity: p50/p90/p99/max, achieved rate and outcomes;
 4. twice capacity: how fast the excess is refused (503) and the admitted requests' p99.
 
-Prints one table per step and, at the end, the whole result as JSON.
+Load comes from the open-loop generator of ``worlddrive loadtest`` (``tools.loadtest.loadgen``,
+latency from the intended send time) with one synthetic ``/plan`` body; the server's own view of
+each level (mean batch size, how fast it answered its 503s and 200s) is read from ``/metrics``
+before and after. Prints one table per step and, at the end, the whole result as JSON.
 """
 
 from __future__ import annotations
@@ -27,20 +30,15 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from tools.loadtest.loadgen import (
-    LevelResult,
-    example_frames,
-    http_request,
-    multipart_plan_body,
-    run_level,
-    run_sequential,
-    wait_ready,
-)
+from tools.loadtest.client import get, wait_ready
+from tools.loadtest.loadgen import LevelResult, LoadGenerator, LoadSpec
+from tools.loadtest.workload import synthetic_workload
 
 
 @dataclass(frozen=True)
@@ -67,7 +65,7 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def spawned_server(env_overrides: dict[str, str], log_path: str):
+def spawned_server(env_overrides: dict[str, str], log_path: str) -> Iterator[str]:
     """A ``worlddrive serve`` child process on a free local port; yields its base URL."""
     port = free_port()
     env = {**os.environ, **env_overrides}
@@ -92,15 +90,11 @@ def spawned_server(env_overrides: dict[str, str], log_path: str):
 
 
 def _get_json(url: str) -> dict[str, Any]:
-    import httpx
-
-    return httpx.get(url, timeout=10.0).json()
+    return get(url).json()
 
 
 def _metrics_text(base: str) -> str:
-    import httpx
-
-    return httpx.get(f"{base}/metrics", timeout=10.0).text
+    return get(f"{base}/metrics").body.decode()
 
 
 def _metric_sum_count(text: str, name: str) -> tuple[float, float]:
@@ -145,9 +139,9 @@ def server_rejections(before: dict[float, float], after: dict[float, float]) -> 
     return bucket_fractions(before, after, {"within_1ms": 0.001, "within_5ms": 0.005})
 
 
-def measure_overhead(url: str, request: bytes, count: int) -> dict[str, float]:
+def measure_overhead(load: LoadGenerator, count: int) -> dict[str, float]:
     """Batch-1 latency decomposition: client end-to-end vs the server's model and stage timings."""
-    samples = asyncio.run(run_sequential(url, request, count))
+    samples = asyncio.run(load.run_sequential(count))
     ok = [s for s in samples if s.status == 200][5:]  # the first few warm the connection
     if not ok:
         return {"requests_ok": 0}
@@ -171,9 +165,8 @@ class CapacitySearch:
     ramp up to the first miss (or down to the first pass), then bisection to within 8 %.
 
     With ``confirm_misses`` a missed level is run once more at the same rate, and the rate fails
-    only if that run misses too. A level's p99 is its second-worst of 200 answers, so one stall of
-    a shared machine otherwise ends the ramp: on the 2-core test machine, four unconfirmed searches
-    of the same defaults gave 17.2-37.0 req/s.
+    only if that run misses too. A level's p99 is its second-worst of 200 answers, so otherwise one
+    stall of a shared machine ends the ramp, and repeated searches scatter widely.
     """
 
     def __init__(self, start_rps: float, options: BenchOptions) -> None:
@@ -189,9 +182,10 @@ class CapacitySearch:
         return self.passed or 0.0
 
     def record(self, result: LevelResult) -> dict[str, Any]:
+        """Judge a level run at ``rate`` and choose the next rate; returns the level's summary."""
         assert self.rate is not None
-        summary = result.summary()
-        ok = result.slo_percentile_ms(99) <= self.options.budget_ms
+        summary = result.plan.slo_summary(result.spec.duration_s)
+        ok = result.plan.slo_percentile_ms(99) <= self.options.budget_ms
         summary["meets_slo"] = ok
         summary["confirming"] = self._confirming
         self.levels.append(summary)
@@ -236,17 +230,21 @@ class Target:
 
     label: str
     base: str
-    request: bytes
+    load: LoadGenerator
     info: dict[str, Any]
     search: CapacitySearch | None = None
 
 
 def make_target(base: str, label: str, options: BenchOptions) -> Target:
-    frames = example_frames(options.frame_height, options.frame_width, options.seed)
-    ego = {"velocity": [8.0, 0.0], "acceleration": [0.0, 0.0], "driving_command": "straight"}
-    body, content_type = multipart_plan_body(frames, ego, options.k)
-    request = http_request(f"{base}/plan", body, content_type, headers={"Authorization": _auth_header()})
-    return Target(label, base, request, _get_json(f"{base}/info"))
+    """A server at ``base``, its ``/info`` read, with a generator of the synthetic ``/plan`` body."""
+    workload = synthetic_workload(options.k, options.frame_height, options.frame_width, options.seed)
+    load = LoadGenerator(base, workload, headers={"Authorization": _auth_header()})
+    return Target(label, base, load, _get_json(f"{base}/info"))
+
+
+def plan_level(rate: float, duration_s: float, seed: int) -> LoadSpec:
+    """A level of Poisson ``/plan`` arrivals only, each request waited for however long it takes."""
+    return LoadSpec(plan_rate=rate, simulate_rate=0.0, duration_s=duration_s, timeout_s=None, seed=seed)
 
 
 def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str, Any]]:
@@ -254,7 +252,7 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
     results: dict[str, dict[str, Any]] = {}
     for target in targets:
         print(f"\n== {target.label}: {target.info['batching']}", flush=True)
-        overhead = measure_overhead(f"{target.base}/plan", target.request, options.overhead_requests)
+        overhead = measure_overhead(target.load, options.overhead_requests)
         print(f"  batch-1 overhead: {overhead}", flush=True)
         exec_1 = float(target.info["batching"]["batch_exec_ms"].get("1", 30.0)) / 1000
         target.search = CapacitySearch(0.45 / max(exec_1, 1e-3), options)
@@ -274,11 +272,7 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             if search is None or search.rate is None:
                 continue
             duration = max(options.search_level_s, options.min_search_requests / search.rate)
-            level = asyncio.run(
-                run_level(
-                    f"{target.base}/plan", target.request, search.rate, duration, seed=options.seed + step
-                )
-            )
+            level = asyncio.run(target.load.run(plan_level(search.rate, duration, options.seed + step)))
             print(_level_line(target.label, search.record(level)), flush=True)
         step += 1
     for target in targets:
@@ -302,9 +296,9 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             rate = target.search.capacity * factor
             metrics_before = _metrics_text(target.base)
             duration = max(seconds, options.min_level_requests / rate)
-            level = asyncio.run(run_level(f"{target.base}/plan", target.request, rate, duration, seed=101))
+            level = asyncio.run(target.load.run(plan_level(rate, duration, seed=101)))
             metrics_after = _metrics_text(target.base)
-            summary = level.summary()
+            summary = level.plan.slo_summary(duration)
             before, after = (_metric_sum_count(t, "plan_batch_size") for t in (metrics_before, metrics_after))
             batches = after[1] - before[1]
             summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
@@ -367,7 +361,7 @@ def _machine() -> dict[str, Any]:
     return {
         "cpus": os.cpu_count(),
         "load_average_at_start": load,
-        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
 

@@ -65,9 +65,9 @@ def register(cli) -> None:
 
 
 def run_loadtest(args: argparse.Namespace) -> int:
-    from tools.loadtest.loadgen import wait_ready
+    from tools.loadtest.client import wait_ready
+    from tools.loadtest.loadgen import LoadGenerator, LoadSpec
     from tools.loadtest.report import format_jobs_table, format_table, plot_sweep, write_json
-    from tools.loadtest.runner import LoadSpec, MixedLoad
     from tools.loadtest.workload import benchmark_workload
 
     plan_rates = args.sweep or [args.plan_rate]
@@ -78,7 +78,8 @@ def run_loadtest(args: argparse.Namespace) -> int:
         wait_ready(args.url.rstrip("/"))
     print(f"building {args.scenes} request bodies from the procedural benchmark ...", flush=True)
     workload = benchmark_workload(args.scenes, args.k, args.steps, *args.frame_size, seed=args.seed)
-    load = MixedLoad(args.url, workload, args.api_key, args.connections)
+    headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
+    load = LoadGenerator(args.url, workload, headers, args.connections)
 
     def spec(plan_rate: float, duration: float, seed: int) -> LoadSpec:
         return LoadSpec(

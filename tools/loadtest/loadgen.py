@@ -1,311 +1,474 @@
-"""An open-loop HTTP load generator for ``/plan`` (serving-reference section 5).
+"""The open-loop load generator behind ``worlddrive bench plan`` and ``worlddrive loadtest``.
 
-Arrivals are Poisson at a fixed offered rate and scheduled independently of responses; each latency
-is measured from the request's *intended* send time, so a slow server (or a lagging generator) shows
-up in the numbers instead of being hidden by coordinated omission. The client is a minimal
-HTTP/1.1 keep-alive connection pool on asyncio streams, with the request bytes built once, so the
-generator spends as little of the shared CPU as possible.
+A level (``LoadSpec``) offers ``/plan`` and ``/simulate`` arrivals at fixed rates for a fixed time.
+Every send time is fixed before the level starts (``arrivals``) and each request goes out at its time
+whether or not the earlier ones have been answered. Its latency is counted from that *intended* send
+time, so a stalled server, or a generator that fell behind, shows up in the latencies instead of being
+hidden by coordinated omission (Gil Tene, "How NOT to Measure Latency"; the correction wrk2 makes).
+How late the generator itself sent each request is recorded too (``send_lag``). Each ``/simulate``
+job accepted with 202 is polled until it is terminal, or cancelled ``job_timeout_s`` after its
+intended send time so that it cannot load the next level, and its video is fetched.
+
+Requests go over ``client.HttpClient`` (pre-serialized bytes on keep-alive connections). A level's
+answers are kept as ``Sample`` records per endpoint (``EndpointStats``) in one ``LevelResult``, which
+has two views: ``LevelResult.summary()``, the load test's (log-bucketed histograms, outcome classes,
+jobs, send lag), and ``EndpointStats.slo_summary()``, the ``/plan`` benchmark's (exact percentiles,
+and the SLO percentile that counts every non-200 answer as a miss).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import io
 import json
-import math
 import time
-import uuid
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from urllib.parse import urlsplit
+from datetime import datetime
+from typing import Any
 
 import numpy as np
 
-from model.types import NUM_HISTORY_FRAMES
+from tools.loadtest.arrivals import ArrivalProcess, arrival_offsets
+from tools.loadtest.client import CONNECTION_ERRORS, HttpClient
+from tools.loadtest.client import http_request as http_request  # also imported by tests/service
+from tools.loadtest.histogram import LatencyHistogram
+from tools.loadtest.workload import Workload
 
-
-def example_frames(height: int = 256, width: int = 512, seed: int = 0) -> list[bytes]:
-    """Four JPEG frames of a synthetic road scene (sky, ground, lane marks), oldest first."""
-    import cv2
-
-    frames = []
-    for index in range(NUM_HISTORY_FRAMES):
-        rng = np.random.default_rng(seed + index)
-        image = np.zeros((height, width, 3), dtype=np.uint8)
-        image[: height // 2] = (135, 180, 235)
-        image[height // 2 :] = (90, 90, 90)
-        for offset in (-0.35, 0.35):
-            x0 = int(width * (0.5 + offset * 0.1))
-            x1 = int(width * (0.5 + offset))
-            cv2.line(image, (x0, height // 2), (x1, height - 1), (240, 240, 240), max(2, width // 150))
-        noise = rng.integers(0, 12, image.shape, dtype=np.uint8)
-        ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray((image + noise)[..., ::-1]))
-        assert ok
-        frames.append(encoded.tobytes())
-    return frames
-
-
-def multipart_body(frames: Sequence[bytes], fields: dict[str, str]) -> tuple[bytes, str]:
-    """A multipart/form-data body of JPEG ``frames`` parts then plain ``fields``, and its Content-Type."""
-    boundary = uuid.uuid4().hex
-    out = io.BytesIO()
-    for index, frame in enumerate(frames):
-        out.write(
-            f'--{boundary}\r\nContent-Disposition: form-data; name="frames"; filename="f{index}.jpg"\r\n'
-            "Content-Type: image/jpeg\r\n\r\n".encode()
-        )
-        out.write(frame)
-        out.write(b"\r\n")
-    for name, value in fields.items():
-        out.write(
-            f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
-        )
-    out.write(f"--{boundary}--\r\n".encode())
-    return out.getvalue(), f"multipart/form-data; boundary={boundary}"
-
-
-def multipart_plan_body(frames: Sequence[bytes], ego_status: dict, k: int) -> tuple[bytes, str]:
-    """A multipart/form-data ``/plan`` body and its Content-Type."""
-    return multipart_body(frames, {"ego_status": json.dumps(ego_status), "k": str(k)})
-
-
-def http_request(url: str, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> bytes:
-    """The raw bytes of a POST to ``url``."""
-    parts = urlsplit(url)
-    lines = [
-        f"POST {parts.path or '/'}{'?' + parts.query if parts.query else ''} HTTP/1.1",
-        f"Host: {parts.netloc}",
-        f"Content-Type: {content_type}",
-        f"Content-Length: {len(body)}",
-    ]
-    lines += [f"{name}: {value}" for name, value in (headers or {}).items()]
-    return ("\r\n".join(lines) + "\r\n\r\n").encode() + body
-
-
+TERMINAL_JOB_STATES = frozenset({"succeeded", "failed", "canceled", "expired"})
+GENERATOR_LAG_WARNING_S = 0.010  # a p99 send lag above this: the generator, not the server, is slow
+OUTCOME_NAMES: tuple[str, ...] = ("2xx", "4xx", "503", "5xx", "timeout", "connection_error", "other")
 # 503 codes answered before any work (service.batcher): the "refused at once" answers.
 ADMISSION_CODES = frozenset({"queue_full", "deadline_unmeetable"})
+START_DELAY_S = 0.05  # from the level's set-up to its clock's zero
 
 
-def _error_code(body: bytes) -> str:
-    try:
-        return str(json.loads(body)["error"]["code"])
-    except (ValueError, KeyError, TypeError):
-        return "unknown"
+@dataclass(frozen=True)
+class LoadSpec:
+    """One load level."""
+
+    plan_rate: float  # /plan arrivals per second
+    simulate_rate: float  # /simulate arrivals per second
+    duration_s: float
+    arrivals: ArrivalProcess = "poisson"
+    timeout_s: float | None = 10.0  # per HTTP request, from its intended send time; None: no limit
+    job_timeout_s: float = 300.0  # per simulation job, from its intended send time
+    poll_interval_s: float = 0.5
+    fetch_video: bool = True
+    seed: int = 0
 
 
-@dataclass
+def outcome_of(status: int) -> str:
+    """The outcome class of an HTTP status: 2xx, 4xx, 503, 5xx or other."""
+    if 200 <= status < 300:
+        return "2xx"
+    if status == 503:
+        return "503"
+    if 400 <= status < 500:
+        return "4xx"
+    if status >= 500:
+        return "5xx"
+    return "other"
+
+
+@dataclass(frozen=True)
 class Sample:
-    scheduled: float  # intended send time (loop clock)
-    finished: float
-    status: int  # 0: connection error
-    body: bytes = b""
+    """One request, its times in seconds from the level's start."""
+
+    intended_s: float  # when it was meant to be sent
+    answered_s: float  # when its answer, or its failure, came
+    status: int  # the HTTP status; 0 when no answer came (see failure)
+    body: bytes = b""  # non-2xx answers' bodies (2xx when kept); the error when status is 0
+    failure: str = ""  # "timeout" or "connection_error" when status is 0
 
     @property
     def latency_s(self) -> float:
-        return self.finished - self.scheduled
+        return self.answered_s - self.intended_s
 
+    @property
+    def outcome(self) -> str:
+        return self.failure or outcome_of(self.status)
 
-class ConnectionPool:
-    """Keep-alive HTTP/1.1 connections to one host; a new one opens whenever none is idle."""
-
-    def __init__(self, host: str, port: int, limit: int = 512) -> None:
-        self.host, self.port = host, port
-        self.idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
-        self.open = 0
-        self.limit = limit
-        self._slots = asyncio.Semaphore(limit)
-
-    async def send(self, request: bytes, keep_body: bool) -> tuple[int, bytes]:
-        """One request/response exchange; a keep-alive connection the server closed is retried once."""
-        async with self._slots:
-            reused = bool(self.idle)
-            try:
-                return await self._exchange(request, keep_body)
-            except (ConnectionError, asyncio.IncompleteReadError) as error:
-                partial = getattr(error, "partial", b"")
-                if not reused or partial:
-                    raise
-            # The server had timed out that idle connection: retry on a new one.
-            return await self._exchange(request, keep_body, fresh=True)
-
-    async def _exchange(self, request: bytes, keep_body: bool, fresh: bool = False) -> tuple[int, bytes]:
-        if self.idle and not fresh:
-            reader, writer = self.idle.pop()
-        else:
-            reader, writer = await asyncio.open_connection(self.host, self.port)
-            self.open += 1
+    @property
+    def error_code(self) -> str:
+        """The ``error.code`` of a JSON error answer, or ``unknown``."""
         try:
-            writer.write(request)
-            head = await reader.readuntil(b"\r\n\r\n")
-            status = int(head.split(b" ", 2)[1])
-            length = 0
-            close = False
-            for line in head.split(b"\r\n")[1:]:
-                name, _, value = line.partition(b":")
-                name = name.strip().lower()
-                if name == b"content-length":
-                    length = int(value)
-                elif name == b"connection" and value.strip().lower() == b"close":
-                    close = True
-            body = await reader.readexactly(length) if length else b""
-        except (OSError, asyncio.IncompleteReadError, ValueError):
-            writer.close()
-            self.open -= 1
-            raise
-        if close:
-            writer.close()
-            self.open -= 1
-        else:
-            self.idle.append((reader, writer))
-        return status, body if keep_body or status != 200 else b""
+            return str(json.loads(self.body)["error"]["code"])
+        except (ValueError, KeyError, TypeError):
+            return "unknown"
 
-    async def close(self) -> None:
-        for _, writer in self.idle:
-            writer.close()
-            with contextlib.suppress(Exception):
-                await writer.wait_closed()
-        self.idle.clear()
+
+def _ms_percentiles(values: list[float], keys: Mapping[str, float]) -> dict[str, float | None]:
+    """Exact (linearly interpolated) percentiles, in ms rounded to 0.01, None when empty."""
+    if not values:
+        return dict.fromkeys(keys)
+    array = 1000 * np.asarray(values, dtype=np.float64)
+    return {key: round(float(np.percentile(array, q)), 2) for key, q in keys.items()}
 
 
 @dataclass
-class LevelResult:
-    """One constant-rate run."""
+class EndpointStats:
+    """Every request to one endpoint in a level."""
 
-    offered_rps: float
-    duration_s: float
-    samples: list[Sample] = field(repr=False)
+    nominal_rps: float
+    samples: list[Sample] = field(default_factory=list)
 
-    def statuses(self) -> dict[str, int]:
-        counts: dict[str, int] = {}
-        for sample in self.samples:
-            key = str(sample.status) if sample.status else f"error {sample.body.decode()[:60]}"
-            counts[key] = counts.get(key, 0) + 1
-        return dict(sorted(counts.items()))
+    def record(self, sample: Sample) -> None:
+        self.samples.append(sample)
 
-    def latencies_ms(self, status: int | None = None) -> np.ndarray:
-        return np.array(
-            [1000 * s.latency_s for s in self.samples if status is None or s.status == status],
-            dtype=np.float64,
-        )
+    @property
+    def sent(self) -> int:
+        return len(self.samples)
+
+    @property
+    def outcomes(self) -> Counter[str]:
+        return Counter(sample.outcome for sample in self.samples)
+
+    @property
+    def statuses(self) -> Counter[str]:
+        """Answers by HTTP status (requests with no answer left out)."""
+        return Counter(str(sample.status) for sample in self.samples if sample.status)
+
+    @property
+    def latency(self) -> LatencyHistogram:
+        """Latency from the intended send time of every request (timeouts at their timeout)."""
+        return self._histogram(self.samples)
+
+    @property
+    def ok_latency(self) -> LatencyHistogram:
+        """Latency from the intended send time of the 2xx answers."""
+        return self._histogram([sample for sample in self.samples if sample.outcome == "2xx"])
+
+    @property
+    def last_answer_s(self) -> float:
+        return max((sample.answered_s for sample in self.samples), default=0.0)
+
+    @staticmethod
+    def _histogram(samples: list[Sample]) -> LatencyHistogram:
+        histogram = LatencyHistogram()
+        for sample in samples:
+            histogram.record(sample.latency_s)
+        return histogram
+
+    def summary(self, duration_s: float) -> dict[str, Any]:
+        """The load test's view: outcome classes and histogram percentiles (``worlddrive loadtest``)."""
+        ok = self.outcomes.get("2xx", 0)
+        span = max(duration_s, self.last_answer_s)
+        outcomes = self.outcomes
+        return {
+            "nominal_rps": self.nominal_rps,
+            "offered_rps": round(self.sent / duration_s, 3),
+            "achieved_ok_rps": round(ok / span, 3) if span else 0.0,
+            "sent": self.sent,
+            "ok_fraction": round(ok / self.sent, 4) if self.sent else None,
+            "outcomes": {name: outcomes.get(name, 0) for name in OUTCOME_NAMES},
+            "statuses": dict(sorted(self.statuses.items())),
+            "ok_latency_ms": self.ok_latency.summary_ms(),
+            "latency_ms": self.latency.summary_ms(),
+        }
 
     def slo_percentile_ms(self, q: float) -> float:
-        """Percentile of latency with every non-200 answer counted as infinitely late (the SLO view)."""
-        values = np.array([1000 * s.latency_s if s.status == 200 else np.inf for s in self.samples])
-        return float(np.percentile(values, q, method="higher")) if len(values) else float("nan")
+        """Percentile of latency with every non-200 answer counted as infinitely late (the SLO view):
+        the ``method="higher"`` order statistic, so the p99 of 200 answers is their second-worst."""
+        values = [1000 * s.latency_s if s.status == 200 else np.inf for s in self.samples]
+        return float(np.percentile(values, q, method="higher")) if values else float("nan")
 
-    def rejection_codes(self) -> dict[str, int]:
-        counts: dict[str, int] = {}
-        for sample in self.samples:
-            if sample.status == 503:
-                code = _error_code(sample.body)
-                counts[code] = counts.get(code, 0) + 1
-        return dict(sorted(counts.items()))
-
-    def summary(self) -> dict[str, object]:
-        ok = self.latencies_ms(200)
-        rejected = self.latencies_ms(503)
-        at_admission = np.array(
-            [
-                1000 * s.latency_s
-                for s in self.samples
-                if s.status == 503 and _error_code(s.body) in ADMISSION_CODES
-            ]
+    def slo_summary(self, duration_s: float) -> dict[str, Any]:
+        """The ``/plan`` benchmark's view (``worlddrive bench plan``): exact percentiles of the 200s,
+        of the 503s and of the 503s refused at admission, answers by status, and the SLO p99."""
+        ok = [s.latency_s for s in self.samples if s.status == 200]
+        rejected = [s for s in self.samples if s.status == 503]
+        at_admission = [s.latency_s for s in rejected if s.error_code in ADMISSION_CODES]
+        answers = Counter(
+            str(s.status) if s.status else f"error {s.body.decode(errors='replace')[:60]}"
+            for s in self.samples
         )
-        finished = [s.finished for s in self.samples]
-        span = (max(finished) - min(s.scheduled for s in self.samples)) if self.samples else 0.0
-
-        def pct(values: np.ndarray, q: float) -> float | None:
-            return round(float(np.percentile(values, q)), 2) if len(values) else None
-
+        codes = Counter(s.error_code for s in rejected)
+        span = (
+            max(s.answered_s for s in self.samples) - min(s.intended_s for s in self.samples)
+            if self.samples
+            else 0.0
+        )
+        tail = {"p50": 50, "p99": 99, "max": 100}
         return {
-            "offered_rps": round(self.offered_rps, 2),
-            "achieved_ok_rps": round(len(ok) / max(span, self.duration_s), 2),
-            "requests": len(self.samples),
-            "outcomes": self.statuses(),
-            "ok_fraction": round(len(ok) / len(self.samples), 4) if self.samples else 0.0,
-            "ok_ms": {"p50": pct(ok, 50), "p90": pct(ok, 90), "p99": pct(ok, 99), "max": pct(ok, 100)},
-            "rejected_503_ms": {
-                "p50": pct(rejected, 50),
-                "p99": pct(rejected, 99),
-                "max": pct(rejected, 100),
-            },
-            "rejected_503_codes": self.rejection_codes(),
-            "rejected_at_admission_ms": {
-                "p50": pct(at_admission, 50),
-                "p99": pct(at_admission, 99),
-                "max": pct(at_admission, 100),
-            },
+            "offered_rps": round(self.nominal_rps, 2),
+            "achieved_ok_rps": round(len(ok) / max(span, duration_s), 2),
+            "requests": self.sent,
+            "outcomes": dict(sorted(answers.items())),
+            "ok_fraction": round(len(ok) / self.sent, 4) if self.samples else 0.0,
+            "ok_ms": _ms_percentiles(ok, {"p50": 50, "p90": 90, "p99": 99, "max": 100}),
+            "rejected_503_ms": _ms_percentiles([s.latency_s for s in rejected], tail),
+            "rejected_503_codes": dict(sorted(codes.items())),
+            "rejected_at_admission_ms": _ms_percentiles(at_admission, tail),
             "slo_p99_ms": round(self.slo_percentile_ms(99), 2) if self.samples else None,
         }
 
 
-def arrival_count(rate_rps: float, duration_s: float) -> int:
-    """Requests in a level: ``rate_rps * duration_s``, rounded down, at least 1.
+@dataclass
+class JobStats:
+    """Simulation jobs accepted with 202: terminal states and completion times."""
 
-    A relative tolerance of 1e-9 keeps a product that is whole up to float rounding whole: a level
-    sized as ``n / rate`` seconds sends ``n`` requests, not ``n - 1`` (10 / r * r is 9.999... for
-    about 2 % of rates r)."""
-    product = rate_rps * duration_s
-    return max(1, math.floor(product * (1 + 1e-9)))
+    outcomes: Counter[str] = field(default_factory=Counter)
+    completion: LatencyHistogram = field(default_factory=LatencyHistogram)  # intended send -> seen succeeded
+    server_queue_wait: LatencyHistogram = field(default_factory=LatencyHistogram)  # created -> started
+    server_run: LatencyHistogram = field(default_factory=LatencyHistogram)  # started -> finished
+    polls: int = 0
+    poll_errors: int = 0
+    videos_ok: int = 0
+    video_errors: int = 0
+    video_bytes: int = 0
+
+    def summary(self) -> dict[str, Any]:
+        def seconds(histogram: LatencyHistogram) -> dict[str, Any]:
+            ms = histogram.summary_ms()
+            return {
+                key: (value if key == "count" or value is None else round(value / 1000, 3))
+                for key, value in ms.items()
+            }
+
+        return {
+            "outcomes": dict(sorted(self.outcomes.items())),
+            "completion_s": seconds(self.completion),
+            "server_queue_wait_s": seconds(self.server_queue_wait),
+            "server_run_s": seconds(self.server_run),
+            "polls": self.polls,
+            "poll_errors": self.poll_errors,
+            "videos_ok": self.videos_ok,
+            "video_errors": self.video_errors,
+            "video_bytes": self.video_bytes,
+        }
 
 
-async def run_level(
-    url: str, request: bytes, rate_rps: float, duration_s: float, seed: int = 0, keep_bodies: bool = False
-) -> LevelResult:
-    """Offer ``rate_rps`` Poisson arrivals for ``duration_s`` and record every answer."""
-    parts = urlsplit(url)
-    pool = ConnectionPool(parts.hostname or "127.0.0.1", parts.port or 80)
-    rng = np.random.default_rng(seed)
-    count = arrival_count(rate_rps, duration_s)
-    gaps = rng.exponential(1.0 / rate_rps, size=count)
-    loop = asyncio.get_running_loop()
-    start = loop.time() + 0.05
-    offsets = np.cumsum(gaps) - gaps[0]
-    samples: list[Sample] = []
+@dataclass
+class LevelResult:
+    """Everything one level measured."""
 
-    async def one(scheduled: float) -> None:
+    spec: LoadSpec
+    plan: EndpointStats
+    simulate: EndpointStats = field(default_factory=lambda: EndpointStats(0.0))
+    jobs: JobStats = field(default_factory=JobStats)
+    send_lag: LatencyHistogram = field(default_factory=LatencyHistogram)  # actual - intended send time
+    wall_s: float = 0.0
+
+    @property
+    def generator_saturated(self) -> bool:
+        """The generator sent late (p99 send lag above ``GENERATOR_LAG_WARNING_S``): the latencies
+        include its own delay."""
+        lag_p99 = self.send_lag.percentile(99)
+        return bool(lag_p99 is not None and lag_p99 > GENERATOR_LAG_WARNING_S)
+
+    def summary(self) -> dict[str, Any]:
+        """The load test's JSON of this level (``worlddrive loadtest``)."""
+        return {
+            "arrivals": self.spec.arrivals,
+            "duration_s": self.spec.duration_s,
+            "wall_s": round(self.wall_s, 2),
+            "plan": self.plan.summary(self.spec.duration_s),
+            "simulate": {**self.simulate.summary(self.spec.duration_s), "jobs": self.jobs.summary()},
+            "generator": {"send_lag_ms": self.send_lag.summary_ms(), "saturated": self.generator_saturated},
+        }
+
+
+def _server_seconds(job: Mapping[str, Any], start_key: str, end_key: str) -> float | None:
+    start, end = job.get(start_key), job.get(end_key)
+    if not start or not end:
+        return None
+    return (datetime.fromisoformat(end) - datetime.fromisoformat(start)).total_seconds()
+
+
+class LoadGenerator:
+    """Runs levels against ``base_url``: the workload's bodies are serialized into requests once, and
+    each level opens its own keep-alive connections (at most ``max_connections``)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        workload: Workload,
+        headers: Mapping[str, str] | None = None,
+        max_connections: int = 512,
+    ) -> None:
+        self.base_url = base_url.rstrip("/")
+        self.headers = dict(headers or {})
+        self.max_connections = max_connections
+        client = self._client()  # (checks the URL)
+        self._plan = [client.prepare("POST", "/plan", r.body, r.content_type) for r in workload.plan]
+        self._simulate = [
+            client.prepare("POST", "/simulate", r.body, r.content_type) for r in workload.simulate
+        ]
+
+    def _client(self) -> HttpClient:
+        return HttpClient(self.base_url, self.headers, self.max_connections)
+
+    async def run(self, spec: LoadSpec) -> LevelResult:
+        """Offer one level and wait for its answers and jobs."""
+        if (spec.plan_rate > 0 and not self._plan) or (spec.simulate_rate > 0 and not self._simulate):
+            raise ValueError("the workload has no body for an endpoint this level loads")
+        rng = np.random.default_rng(spec.seed)
+        schedule = sorted(
+            [(float(t), "plan") for t in arrival_offsets(spec.plan_rate, spec.duration_s, spec.arrivals, rng)]
+            + [
+                (float(t), "simulate")
+                for t in arrival_offsets(spec.simulate_rate, spec.duration_s, spec.arrivals, rng)
+            ]
+        )
+        result = LevelResult(spec, EndpointStats(spec.plan_rate), EndpointStats(spec.simulate_rate))
+        client = self._client()
+        loop = asyncio.get_running_loop()
+        start = loop.time() + START_DELAY_S
+        began_wall = time.perf_counter()
+        tasks: list[asyncio.Future[None]] = []
+        sent = {"plan": 0, "simulate": 0}
         try:
-            status, body = await pool.send(request, keep_bodies)
-        except (OSError, asyncio.IncompleteReadError, ValueError) as error:
-            status, body = 0, f"{type(error).__name__}: {error}".encode()
-        samples.append(Sample(scheduled, loop.time(), status, body))
+            for offset, kind in schedule:
+                delay = start + offset - loop.time()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                result.send_lag.record(loop.time() - start - offset)
+                if kind == "plan":
+                    request = self._plan[sent["plan"] % len(self._plan)]
+                    coroutine = self._plan_one(client, spec, result, start, offset, request)
+                else:
+                    request = self._simulate[sent["simulate"] % len(self._simulate)]
+                    coroutine = self._simulate_one(client, spec, result, start, offset, request)
+                sent[kind] += 1
+                tasks.append(asyncio.ensure_future(coroutine))
+            await asyncio.gather(*tasks)
+        except BaseException:  # an error or a cancellation: stop the requests still out
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            raise
+        finally:
+            await client.close()
+        result.wall_s = time.perf_counter() - began_wall
+        return result
 
-    tasks = []
-    for offset in offsets:
-        scheduled = start + float(offset)
-        delay = scheduled - loop.time()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        tasks.append(asyncio.ensure_future(one(scheduled)))
-    await asyncio.gather(*tasks)
-    await pool.close()
-    return LevelResult(rate_rps, duration_s, samples)
+    async def run_sequential(self, count: int, gap_s: float = 0.02) -> list[Sample]:
+        """``count`` requests of the first ``/plan`` body one at a time (batch 1 by construction),
+        ``gap_s`` apart, bodies kept; an error is raised, not recorded."""
+        client = self._client()
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        samples = []
+        try:
+            for _ in range(count):
+                began = loop.time() - start
+                response = await client.send(self._plan[0], keep_body=True)
+                samples.append(Sample(began, loop.time() - start, response.status, response.body))
+                await asyncio.sleep(gap_s)
+        finally:
+            await client.close()
+        return samples
 
+    @staticmethod
+    async def _exchange(
+        client: HttpClient,
+        request: bytes,
+        start: float,
+        offset: float,
+        timeout_s: float | None,
+        keep_body: bool,
+    ) -> Sample:
+        """Send ``request`` (meant to leave at ``start + offset``); its answer or failure as a Sample."""
+        loop = asyncio.get_running_loop()
+        status, body, failure = 0, b"", ""
+        try:
+            if timeout_s is None:
+                response = await client.send(request, keep_body)
+            else:
+                deadline = max(start + offset + timeout_s, loop.time() + 0.001)
+                async with asyncio.timeout_at(deadline):
+                    response = await client.send(request, keep_body)
+            status, body = response.status, response.body
+        except TimeoutError as error:  # the deadline, or the system's connect timeout
+            failure = "timeout"
+            body = (
+                f"TimeoutError: {error}" if str(error) else f"TimeoutError: no answer within {timeout_s} s"
+            ).encode()
+        except CONNECTION_ERRORS as error:
+            body, failure = f"{type(error).__name__}: {error}".encode(), "connection_error"
+        return Sample(offset, loop.time() - start, status, body, failure)
 
-async def run_sequential(url: str, request: bytes, count: int, gap_s: float = 0.02) -> list[Sample]:
-    """``count`` requests one at a time (batch 1 by construction), bodies kept."""
-    parts = urlsplit(url)
-    pool = ConnectionPool(parts.hostname or "127.0.0.1", parts.port or 80)
-    loop = asyncio.get_running_loop()
-    samples = []
-    for _ in range(count):
-        began = loop.time()
-        status, body = await pool.send(request, keep_body=True)
-        samples.append(Sample(began, loop.time(), status, body))
-        await asyncio.sleep(gap_s)
-    await pool.close()
-    return samples
+    async def _plan_one(
+        self,
+        client: HttpClient,
+        spec: LoadSpec,
+        result: LevelResult,
+        start: float,
+        offset: float,
+        request: bytes,
+    ) -> None:
+        result.plan.record(await self._exchange(client, request, start, offset, spec.timeout_s, False))
 
+    async def _simulate_one(
+        self,
+        client: HttpClient,
+        spec: LoadSpec,
+        result: LevelResult,
+        start: float,
+        offset: float,
+        request: bytes,
+    ) -> None:
+        sample = await self._exchange(client, request, start, offset, spec.timeout_s, True)
+        result.simulate.record(sample)
+        if sample.status != 202:
+            return
+        try:
+            job_id = str(json.loads(sample.body)["id"])
+        except (ValueError, KeyError, TypeError):
+            result.jobs.outcomes["bad_response"] += 1
+            return
+        await self._follow_job(client, spec, result.jobs, start + offset, job_id)
 
-def wait_ready(base_url: str, timeout_s: float = 300.0) -> None:
-    """Block until ``GET /readyz`` answers 200."""
-    import httpx
-
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(f"{base_url}/readyz", timeout=2.0).status_code == 200:
+    async def _follow_job(
+        self, client: HttpClient, spec: LoadSpec, jobs: JobStats, intended: float, job_id: str
+    ) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = intended + spec.job_timeout_s
+        while True:
+            await asyncio.sleep(max(0.0, min(spec.poll_interval_s, deadline - loop.time())))
+            if loop.time() >= deadline:
+                jobs.outcomes["timeout"] += 1
+                with contextlib.suppress(TimeoutError, *CONNECTION_ERRORS):
+                    async with asyncio.timeout(spec.timeout_s):
+                        await client.request("POST", f"/simulate/{job_id}/cancel")
                 return
-        time.sleep(0.25)
-    raise TimeoutError(f"{base_url} not ready after {timeout_s:.0f} s")
+            jobs.polls += 1
+            job = None
+            with contextlib.suppress(TimeoutError, *CONNECTION_ERRORS):
+                async with asyncio.timeout(spec.timeout_s):
+                    response = await client.request("GET", f"/simulate/{job_id}")
+                job = response.json() if response.status == 200 else None
+            if not isinstance(job, dict):
+                jobs.poll_errors += 1
+                continue
+            status = job.get("status")
+            if status in TERMINAL_JOB_STATES:
+                break
+        jobs.outcomes[str(status)] += 1
+        if status != "succeeded":
+            return
+        jobs.completion.record(loop.time() - intended)
+        for histogram, keys in (
+            (jobs.server_queue_wait, ("created_at", "started_at")),
+            (jobs.server_run, ("started_at", "finished_at")),
+        ):
+            seconds = _server_seconds(job, *keys)
+            if seconds is not None:
+                histogram.record(seconds)
+        if not spec.fetch_video:
+            return
+        video = None
+        with contextlib.suppress(TimeoutError, *CONNECTION_ERRORS):
+            async with asyncio.timeout(spec.timeout_s):
+                video = await client.request("GET", f"/simulate/{job_id}/video")
+        if (
+            video is not None
+            and video.status == 200
+            and video.headers.get("content-type", "").startswith("video/mp4")
+        ):
+            jobs.videos_ok += 1
+            jobs.video_bytes += len(video.body)
+        else:
+            jobs.video_errors += 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tools.loadtest.arrivals import arrival_offsets
+from tools.loadtest.arrivals import arrival_count, arrival_offsets
 
 
 def test_constant_arrivals_are_evenly_spaced_within_the_duration() -> None:
@@ -35,3 +35,28 @@ def test_bad_arguments_are_refused() -> None:
         arrival_offsets(1.0, 1.0, "bursty", np.random.default_rng(0))  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         arrival_offsets(-1.0, 1.0, "poisson", np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("process", ["constant", "poisson"])
+def test_a_level_sized_for_n_requests_schedules_n_within_its_duration(process) -> None:
+    rng = np.random.default_rng(3)
+    for rate in (19.635095590260786, 0.7, 3.0, 41.3):
+        for n in (1, 10, 200):
+            offsets = arrival_offsets(rate, n / rate, process, rng)
+            assert len(offsets) == n == arrival_count(rate, n / rate)
+            assert np.all(np.diff(offsets) >= 0) and offsets[0] >= 0 and offsets[-1] < n / rate
+    # Shorter than one gap: still one request, inside the level.
+    (only,) = arrival_offsets(0.1, 2.0, process, rng)
+    assert 0 <= only < 2.0
+
+
+def test_poisson_gaps_have_the_mean_of_the_rate() -> None:
+    gaps = np.diff(arrival_offsets(40.0, 100.0, "poisson", np.random.default_rng(5)))
+    assert gaps.mean() == pytest.approx(1 / 40.0, rel=0.01)
+    assert np.mean(gaps > 2 / 40.0) == pytest.approx(np.exp(-2), abs=0.02)  # exponential tail
+
+
+def test_arrival_count_of_a_zero_rate_is_zero() -> None:
+    assert arrival_count(0.0, 5.0) == 0
+    with pytest.raises(ValueError):
+        arrival_count(1.0, 0.0)

@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 from tools.loadtest.histogram import LatencyHistogram
+from tools.loadtest.loadgen import EndpointStats, JobStats, LevelResult, LoadSpec, Sample
 from tools.loadtest.report import format_jobs_table, format_table, plot_sweep
-from tools.loadtest.runner import EndpointStats, JobStats, LevelResult, LoadSpec
 
 
 def level(plan_rate: float, ok: int, shed: int) -> dict:
     spec = LoadSpec(plan_rate=plan_rate, simulate_rate=0.5, duration_s=10.0)
     plan, simulate, jobs = EndpointStats(plan_rate), EndpointStats(0.5), JobStats()
-    for index in range(ok + shed):
-        plan.sent += 1
-        plan.record("2xx" if index < ok else "503", 0.05 + 0.001 * index, 1.0)
-    simulate.sent = 2
+    for index in range(ok + shed):  # answered 1 s into the level
+        plan.record(Sample(1.0 - (0.05 + 0.001 * index), 1.0, 200 if index < ok else 503))
     for _ in range(2):
-        simulate.record("2xx", 0.01, 1.0, 202)
+        simulate.record(Sample(1.0 - 0.01, 1.0, 202))
         jobs.outcomes["succeeded"] += 1
         jobs.completion.record(3.0)
     jobs.outcomes["failed"] += 1

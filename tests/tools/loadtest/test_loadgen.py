@@ -1,4 +1,4 @@
-"""The mixed-workload runner over real sockets: against a scripted HTTP server (every outcome class,
+"""The load generator over real sockets: against a scripted HTTP server (every outcome class,
 coordinated omission, job timeouts and cancels) and, end to end, `worlddrive loadtest` against the real
 WorldDrive app with its embedded simulation worker."""
 
@@ -14,7 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from live_server import live_server
 
-from tools.loadtest.runner import LoadSpec, MixedLoad, outcome_of
+from tools.loadtest.loadgen import LoadGenerator, LoadSpec, outcome_of
 from tools.loadtest.workload import EncodedRequest, Workload
 
 TINY = Workload(
@@ -97,7 +97,7 @@ def test_every_outcome_is_counted_and_jobs_are_followed_or_cancelled() -> None:
         poll_interval_s=0.1,
     )
     with live_server(app) as base:
-        result = asyncio.run(MixedLoad(base, TINY).run(spec))
+        result = asyncio.run(LoadGenerator(base, TINY).run(spec))
     summary = result.summary()
     plan = summary["plan"]
     assert plan["sent"] == 10
@@ -124,7 +124,7 @@ def test_latency_counts_from_the_intended_send_time() -> None:
     each one late (a closed-loop client would have waited and recorded a single slow request)."""
     spec = LoadSpec(plan_rate=20.0, simulate_rate=0.0, duration_s=1.5, arrivals="constant", timeout_s=5.0)
     with live_server(scripted_app(stall_first_s=1.0)) as base:
-        result = asyncio.run(MixedLoad(base, TINY).run(spec))
+        result = asyncio.run(LoadGenerator(base, TINY).run(spec))
     plan = result.summary()["plan"]
     assert plan["outcomes"]["2xx"] == plan["sent"] == 30
     latency = result.plan.ok_latency
@@ -171,3 +171,58 @@ def test_loadtest_command_against_the_real_service(tmp_path) -> None:
         assert jobs["outcomes"] == {"succeeded": level["simulate"]["sent"]}
         assert jobs["videos_ok"] == level["simulate"]["sent"] and jobs["completion_s"]["max"] > 0
     assert (out / "loadtest.png").read_bytes().startswith(b"\x89PNG")
+
+
+def bench_view_app() -> FastAPI:
+    """/plan answers 200 (with a body), then 503 queue_full, 503 deadline_unmeetable, 503 draining."""
+    app = FastAPI()
+    plans = count()
+
+    @app.post("/plan")
+    async def plan() -> Response:
+        number = next(plans)
+        code = (None, "queue_full", "deadline_unmeetable", "draining")[number % 4]
+        if code is None:
+            return JSONResponse({"timing_ms": {"model": 1.0}, "n": number})
+        return JSONResponse({"error": {"code": code, "message": "no"}}, status_code=503)
+
+    @app.get("/readyz")
+    async def ready() -> dict:
+        return {"ready": True}
+
+    return app
+
+
+def test_the_plan_benchmark_view_of_a_level() -> None:
+    """bench plan's numbers from the same generator: answers by status, 503 codes, those refused at
+    admission, and the SLO p99 that counts every non-200 as a miss; exactly n requests in n / rate s."""
+    rate = 19.635095590260786
+    spec = LoadSpec(plan_rate=rate, simulate_rate=0.0, duration_s=40 / rate, timeout_s=None, seed=4)
+    with live_server(bench_view_app()) as base:
+        load = LoadGenerator(base, TINY, headers={"Authorization": "Bearer none"})
+        result = asyncio.run(load.run(spec))
+        sequential = asyncio.run(load.run_sequential(4, gap_s=0.0))
+    view = result.plan.slo_summary(spec.duration_s)
+    assert view["requests"] == result.plan.sent == 40
+    assert view["outcomes"] == {"200": 10, "503": 30}
+    assert view["rejected_503_codes"] == {"deadline_unmeetable": 10, "draining": 10, "queue_full": 10}
+    assert view["ok_fraction"] == 0.25 and view["offered_rps"] == round(rate, 2)
+    assert view["slo_p99_ms"] == float("inf") and result.plan.slo_percentile_ms(20) < 1000
+    assert 0 < view["rejected_at_admission_ms"]["p50"] <= view["rejected_at_admission_ms"]["max"]
+    assert all(s.body == b"" for s in result.plan.samples if s.status == 200)  # 2xx bodies dropped
+    assert all(s.error_code != "unknown" for s in result.plan.samples if s.status == 503)
+    assert [s.status for s in sequential] == [200, 503, 503, 503]  # one at a time, bodies kept
+    assert json.loads(sequential[0].body)["timing_ms"] == {"model": 1.0}
+    assert all(0 < s.latency_s < 5 for s in sequential)
+    assert result.summary()["plan"]["statuses"] == {"200": 10, "503": 30}  # the load test's view
+
+
+def test_requests_that_cannot_connect_are_recorded_as_connection_errors() -> None:
+    from live_server import free_port
+
+    spec = LoadSpec(plan_rate=20.0, simulate_rate=0.0, duration_s=0.25, arrivals="constant")
+    result = asyncio.run(LoadGenerator(f"http://127.0.0.1:{free_port()}", TINY).run(spec))
+    assert result.summary()["plan"]["outcomes"]["connection_error"] == result.plan.sent == 5
+    (answer,) = result.plan.slo_summary(spec.duration_s)["outcomes"]
+    assert answer.startswith("error ConnectionRefusedError")
+    assert result.plan.slo_percentile_ms(0) == float("inf")
