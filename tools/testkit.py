@@ -1,4 +1,6 @@
-"""Helpers for the tests of the queue, the worker and the simulate API (imported by tests only)."""
+"""Helpers shared by the tests and the tools: the Redis test server's URL, key prefixes no other run
+uses, and sample simulation inputs (the tests of the queue, the worker and the simulate API;
+``worlddrive bench simulate`` and ``simulate-faults``)."""
 
 from __future__ import annotations
 

@@ -19,15 +19,18 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 from tools.testkit import delete_prefix, sample_input, unique_prefix
-from worker.jobs import JobSpec, JobStatus
+from worker.jobs import Job, JobSpec, JobStatus
 from worker.queue import JobQueue, QueueConfig, open_queue
 from worker.video import decode_mp4
 
 COMPLETION_LOG = re.compile(r"job (sim_[A-Za-z0-9_-]+) succeeded")
+T = TypeVar("T")
 
 
 @dataclass
@@ -44,6 +47,7 @@ class WorkerPool:
     started: int = 0
 
     def spawn(self, extra_args: tuple[str, ...] = ()) -> str:
+        """Start one more worker; returns its name (also its worker id)."""
         self.started += 1
         name = f"fault-w{self.started}"
         log_path = self.log_dir / f"{name}.log"
@@ -85,14 +89,22 @@ class WorkerPool:
                 process.wait()
         self.processes.clear()
 
-    def completions(self) -> collections.Counter:
-        counts: collections.Counter = collections.Counter()
+    def completions(self) -> collections.Counter[str]:
+        """How many times each job's completion was logged, over every worker's log."""
+        counts: collections.Counter[str] = collections.Counter()
         for path in self.logs.values():
             counts.update(COMPLETION_LOG.findall(path.read_text(errors="replace")))
         return counts
 
 
-def _wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.02):
+def _job(queue: JobQueue, job_id: str) -> Job:
+    job = queue.get(job_id)
+    if job is None:
+        raise KeyError(f"job {job_id} is not in the queue")
+    return job
+
+
+def _wait_for(condition: Callable[[], T | None], timeout_s: float, what: str, poll_s: float = 0.02) -> T:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = condition()
@@ -104,7 +116,7 @@ def _wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.02):
 
 def run_campaign(
     backend: str, trials: int, jobs_per_trial: int, steps: int, lease_s: float, redis_url: str
-) -> dict:
+) -> dict[str, Any]:
     """Run ``trials`` kill -9 trials on one backend; returns the counts (see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix=f"worlddrive-faults-{backend}-") as directory:
         data_dir = Path(directory)
@@ -129,7 +141,7 @@ def _trials(
     jobs_per_trial: int,
     steps: int,
     lease_s: float,
-) -> dict:
+) -> dict[str, Any]:
     from model.presets import get_config
 
     height, width = get_config("cpu").world_model_image_size
@@ -148,33 +160,36 @@ def _trials(
         ]
         all_ids += ids
 
-        def running_mid_job(ids=ids):
+        def running_mid_job(ids: list[str] = ids) -> Job | None:
             for job_id in ids:
-                job = queue.get(job_id)
+                job = _job(queue, job_id)
                 mid_job = job.status is JobStatus.RUNNING and 1 <= job.progress_step < steps
                 if mid_job and job.worker_id in pool.processes:
                     return job
             return None
 
         victim = _wait_for(running_mid_job, 120, f"a running job in trial {trial}")
+        assert victim.worker_id is not None  # running_mid_job found it in pool.processes
         pool.kill(victim.worker_id)
-        if queue.get(victim.id).status is JobStatus.RUNNING:
+        if _job(queue, victim.id).status is JobStatus.RUNNING:
             killed_mid_job += 1
         if trial < trials - 1:  # a restarted worker for the next trials; the survivor reclaims meanwhile
             pool.wait_ready(pool.spawn())
 
-        def all_terminal(ids=ids):
-            return all(queue.get(job_id).status.terminal for job_id in ids)
+        def all_terminal(ids: list[str] = ids) -> bool:
+            return all(_job(queue, job_id).status.terminal for job_id in ids)
 
         _wait_for(all_terminal, 300, f"the jobs of trial {trial}", poll_s=0.1)
     elapsed = time.monotonic() - began
     completions = pool.completions()
-    jobs = {job_id: queue.get(job_id) for job_id in all_ids}
+    jobs = {job_id: _job(queue, job_id) for job_id in all_ids}
     succeeded = [job_id for job_id, job in jobs.items() if job.status is JobStatus.SUCCEEDED]
     playable = 0
     for job_id in succeeded:
-        frames, _, codec = decode_mp4(queue.read_video(job_id))
-        playable += int(frames.shape[0] == 9 and codec == "h264")
+        video = queue.read_video(job_id)
+        if video is not None:
+            frames, _, codec = decode_mp4(video)
+            playable += int(frames.shape[0] == 9 and codec == "h264")
     return {
         "backend": backend,
         "trials": trials,
@@ -194,7 +209,8 @@ def _trials(
     }
 
 
-def campaign_passed(result: dict) -> bool:
+def campaign_passed(result: dict[str, Any]) -> bool:
+    """No job lost or completed twice, every completion logged, every video playable."""
     return (
         result["lost"] == 0
         and result["completed_twice"] == 0
@@ -224,7 +240,7 @@ def run_fault_trials(args: argparse.Namespace) -> int:
     return 0 if all(campaign_passed(result) for result in results) else 1
 
 
-def register(cli) -> None:
+def register(cli: Any) -> None:
     """Add ``worlddrive bench simulate-faults``."""
     faults = cli.add_command(
         "simulate-faults",

@@ -299,19 +299,22 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             level = asyncio.run(target.load.run(plan_level(rate, duration, seed=101)))
             metrics_after = _metrics_text(target.base)
             summary = level.plan.slo_summary(duration)
-            before, after = (_metric_sum_count(t, "plan_batch_size") for t in (metrics_before, metrics_after))
-            batches = after[1] - before[1]
-            summary["mean_batch_size"] = round((after[0] - before[0]) / batches, 2) if batches else None
-            rejected = (
-                _metric_buckets(t, "plan_rejected_duration_seconds") for t in (metrics_before, metrics_after)
+            (sum_before, count_before), (sum_after, count_after) = (
+                _metric_sum_count(t, "plan_batch_size") for t in (metrics_before, metrics_after)
             )
-            summary["server_503"] = server_rejections(*rejected)
+            batches = count_after - count_before
+            summary["mean_batch_size"] = round((sum_after - sum_before) / batches, 2) if batches else None
+            summary["server_503"] = server_rejections(
+                _metric_buckets(metrics_before, "plan_rejected_duration_seconds"),
+                _metric_buckets(metrics_after, "plan_rejected_duration_seconds"),
+            )
             # The 200s as the server timed them: a gap to the client's view is time outside the
             # handler (HTTP, the event loop's backlog, the generator on the same CPU).
-            answered = (
-                _metric_buckets(t, "plan_request_duration_seconds") for t in (metrics_before, metrics_after)
+            summary["server_200"] = bucket_fractions(
+                _metric_buckets(metrics_before, "plan_request_duration_seconds"),
+                _metric_buckets(metrics_after, "plan_request_duration_seconds"),
+                {"within_budget": options.budget_ms / 1000},
             )
-            summary["server_200"] = bucket_fractions(*answered, {"within_budget": options.budget_ms / 1000})
             results[target.label][name] = summary
             print(_level_line(target.label, summary), flush=True)
     return [results[t.label] for t in targets]

@@ -1,5 +1,12 @@
 """``worlddrive bench simulate``: simulation jobs per minute through the real queue and worker, batched
-vs sequential in the same run (alternating rounds, so machine noise hits both), and time per step."""
+vs sequential in the same run, and time per denoising step.
+
+Jobs of random frames (``tools.testkit.sample_input``) are submitted to a fresh SQLite (or Redis)
+queue, then drained by an in-process ``SimulationWorker`` with batches of 1 or ``--batch``; the rounds
+alternate, so machine noise hits both. Per round: wall seconds, jobs per minute, process CPU seconds
+per job, the median time of a denoising step (the first, which also encodes the frames, left out)
+and the encoding time per job.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from tools.testkit import sample_input
 from worker.jobs import JobSpec, JobStatus
@@ -29,7 +37,7 @@ def _open(args: argparse.Namespace, directory: Path) -> tuple[JobQueue, str | No
     return SQLiteJobQueue(directory / "jobs.db", directory / "videos"), None
 
 
-def _round(queue: JobQueue, runner, spec: JobSpec, jobs: int, batch: int) -> dict:
+def _round(queue: JobQueue, runner: Any, spec: JobSpec, jobs: int, batch: int) -> dict[str, Any]:
     """Submit ``jobs`` jobs, then drain them with batches of up to ``batch``; wall time of the drain."""
     ids = [
         queue.submit(JobSpec(**{**spec.__dict__, "seed": i}), sample_input(spec.height, spec.width, i))[0].id
@@ -41,7 +49,8 @@ def _round(queue: JobQueue, runner, spec: JobSpec, jobs: int, batch: int) -> dic
     while (report := worker.run_once()).claimed:
         reports.append(report)
     elapsed, cpu = time.perf_counter() - began, time.process_time() - cpu_began
-    if not all(queue.get(job_id).status is JobStatus.SUCCEEDED for job_id in ids):
+    finished = [queue.get(job_id) for job_id in ids]
+    if not all(job is not None and job.status is JobStatus.SUCCEEDED for job in finished):
         raise RuntimeError("a benchmark job did not succeed")
     # The first step also includes encoding the history frames: leave it out of the step time.
     steps = [s for report in reports for s in report.step_s[1:]]
@@ -72,7 +81,7 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
         try:
             _round(queue, runner, spec, min(args.batch, args.jobs), args.batch)  # warm-up
             single = _round(queue, runner, spec, 1, 1)
-            rounds: dict[str, list[dict]] = {"sequential": [], "batched": []}
+            rounds: dict[str, list[dict[str, Any]]] = {"sequential": [], "batched": []}
             for _ in range(args.rounds):
                 rounds["sequential"].append(_round(queue, runner, spec, args.jobs, 1))
                 rounds["batched"].append(_round(queue, runner, spec, args.jobs, args.batch))
@@ -116,7 +125,7 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
     print(f"one 9-frame video, submit to stored MP4: {single['seconds']:.2f} s")
     print(
         f"{'mode':<11} {'round':>5} {'batch':>5} {'jobs':>4} {'seconds':>8} {'jobs/min':>9} "
-        f"{'ms/step':>8} {'ms/step/job':>11} {'encode ms/job':>13}"
+        f"{'ms/step':>8} {'ms/step/job':>11} {'encode ms/job':>13} {'CPU s/job':>9}"
     )
     for mode, size in (("sequential", 1), ("batched", args.batch)):
         for index, row in enumerate(rounds[mode]):
@@ -138,7 +147,7 @@ def run_simulate_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(cli) -> None:
+def register(cli: Any) -> None:
     """Add ``worlddrive bench simulate``."""
     bench = cli.add_command(
         "simulate",

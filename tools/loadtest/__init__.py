@@ -1,7 +1,9 @@
-"""``worlddrive loadtest``: open-loop load and latency testing of a WorldDrive deployment, for users.
+"""Open-loop load generation and latency measurement of a WorldDrive deployment.
 
-A mixed workload (a ``/plan`` rate plus a ``/simulate`` rate) is offered against any base URL with
-constant or Poisson arrivals scheduled independently of the answers; every latency is measured from
-the request's intended send time (no coordinated omission) into a log-bucketed histogram. See
-``service/loadtest/cli.py`` for the command and ``service/loadtest/locustfile.py`` for Locust users.
+One generator (``loadgen``) serves ``worlddrive loadtest`` (``cli``: a mixed ``/plan`` + ``/simulate``
+workload against any base URL, tables and a plot from ``report``) and ``worlddrive bench plan``
+(``tools.bench.plan``). Its parts: the arrival schedule (``arrivals``), the HTTP client (``client``),
+the request bodies (``workload``) and a log-bucketed latency histogram (``histogram``). Every latency
+is measured from the request's intended send time. ``locustfile`` offers the same workload to teams
+that run Locust (a closed loop: see its docstring).
 """

@@ -1,8 +1,10 @@
 """``worlddrive loadtest``: a mixed ``/plan`` + ``/simulate`` open-loop load test against any base URL.
 
 One level (``--plan-rate``/``--simulate-rate``) or a sweep over /plan rates (``--sweep 2,4,8``, the
-/simulate rate held). Prints Markdown tables; ``--out DIR`` writes ``DIR/loadtest.json`` (every
-number) and ``DIR/loadtest.png`` (latency vs offered load).
+/simulate rate held), after an optional discarded warm-up level. Bodies come from the procedural
+benchmark's scenes; arrivals, timing and job following are ``tools.loadtest.loadgen``'s. Prints
+Markdown tables and warns when the generator itself sent late; ``--out DIR`` writes
+``DIR/loadtest.json`` (every number) and ``DIR/loadtest.png`` (latency vs offered load).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import datetime as dt
 import platform
 import sys
 from pathlib import Path
+from typing import Any
 
 from tools.loadtest.arrivals import ARRIVAL_PROCESSES
 
@@ -35,7 +38,8 @@ def _size(text: str) -> tuple[int, int]:
     return height, width
 
 
-def register(cli) -> None:
+def register(cli: Any) -> None:
+    """Add ``worlddrive loadtest``."""
     parser = cli.add_command(
         "loadtest",
         "open-loop load test: /plan + /simulate arrivals against a base URL, latency from intended send time",
@@ -77,7 +81,10 @@ def run_loadtest(args: argparse.Namespace) -> int:
     if not args.no_wait_ready:
         wait_ready(args.url.rstrip("/"))
     print(f"building {args.scenes} request bodies from the procedural benchmark ...", flush=True)
-    workload = benchmark_workload(args.scenes, args.k, args.steps, *args.frame_size, seed=args.seed)
+    height, width = args.frame_size
+    workload = benchmark_workload(
+        args.scenes, args.k, args.steps, frame_height=height, frame_width=width, seed=args.seed
+    )
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     load = LoadGenerator(args.url, workload, headers, args.connections)
 

@@ -99,7 +99,7 @@ async def _read_response(reader: asyncio.StreamReader) -> tuple[int, dict[str, s
 
 
 async def _read_chunked(reader: asyncio.StreamReader) -> bytes:
-    chunks = []
+    chunks: list[bytes] = []
     while True:
         size = int((await reader.readuntil(b"\r\n")).split(b";", 1)[0].strip(), 16)
         if size == 0:
@@ -152,7 +152,8 @@ class HttpClient:
             try:
                 return await self._exchange(request, keep_body, fresh=False)
             except (ConnectionError, asyncio.IncompleteReadError) as error:
-                if not reused or getattr(error, "partial", b""):
+                answered = isinstance(error, asyncio.IncompleteReadError) and bool(error.partial)
+                if not reused or answered:
                     raise
             return await self._exchange(request, keep_body, fresh=True)
 

@@ -1,8 +1,10 @@
-"""A log-bucketed latency histogram (HdrHistogram-style): fixed memory, bounded relative error.
+"""A log-bucketed latency histogram in the manner of Gil Tene's HdrHistogram: fixed memory, bounded
+relative error.
 
 Values land in buckets whose width grows geometrically, so a percentile is exact to within
-``relative_precision`` of the value at any scale (10 us .. 1000 s). Histograms of the same shape merge
-by adding counts, which is how per-level results combine.
+``relative_precision`` of the value at any scale (10 us .. 1000 s), however many values are
+recorded. Histograms of the same shape merge by adding counts. The load test reports its
+percentiles from these; ``worlddrive bench plan`` takes exact order statistics of its (fewer) samples.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A Locust file for teams that already run Locust: the same mixed /plan + /simulate workload.
 
     pip install locust
-    locust -f service/loadtest/locustfile.py --host http://127.0.0.1:8000 --headless -u 20 -r 5 -t 2m
+    locust -f tools/loadtest/locustfile.py --host http://127.0.0.1:8000 --headless -u 20 -r 5 -t 2m
 
 Environment: ``WORLDDRIVE_LOCUST_SCENES`` (benchmark scenes to cycle, 4), ``WORLDDRIVE_LOCUST_STEPS``
 (denoising steps per job; default the server's), ``WORLDDRIVE_LOCUST_API_KEY`` (sent as a Bearer token).
@@ -20,9 +20,9 @@ import time
 
 from locust import HttpUser, between, constant_throughput, task
 
+from tools.loadtest.loadgen import TERMINAL_JOB_STATES as TERMINAL
 from tools.loadtest.workload import benchmark_workload
 
-TERMINAL = {"succeeded", "failed", "canceled", "expired"}
 _steps = os.environ.get("WORLDDRIVE_LOCUST_STEPS")
 WORKLOAD = benchmark_workload(
     scenes=int(os.environ.get("WORLDDRIVE_LOCUST_SCENES", "4")),

@@ -1,4 +1,5 @@
-"""Tables, the JSON report and the latency-vs-offered-load plot of a load test."""
+"""Tables, the JSON report and the latency-vs-offered-load plot of a load test, from the levels'
+``LevelResult.summary()`` dicts (``worlddrive loadtest``)."""
 
 from __future__ import annotations
 
@@ -76,6 +77,7 @@ def format_jobs_table(levels: list[dict[str, Any]]) -> str:
 
 
 def write_json(report: dict[str, Any], path: Path) -> None:
+    """Write ``report`` as indented JSON, creating the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2) + "\n")
 
