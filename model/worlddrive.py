@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -94,6 +95,21 @@ class PlanOutput:
         return self.trajectories[rows, self.selected]
 
 
+class PlanStages(Protocol):
+    """What can run :meth:`WorldDrive.plan`'s three networks in place of eager PyTorch (the plan
+    runtimes of :mod:`model.export.runtimes`); the top-k selection stays in :meth:`WorldDrive.plan`."""
+
+    def covers(self, batch: int) -> bool: ...
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor: ...
+
+    def plan(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput: ...
+
+    def reward(
+        self, visual_tokens: torch.Tensor, anchors: torch.Tensor, offsets: torch.Tensor
+    ) -> torch.Tensor: ...
+
+
 class WorldDrive(nn.Module):
     """The whole model. Build with :meth:`from_preset` or :meth:`from_pretrained`."""
 
@@ -130,6 +146,8 @@ class WorldDrive(nn.Module):
         self.vae_bf16 = False  # runtime precision knobs, see set_autocast
         self.network_bf16 = False
         self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
+        # Another runtime for plan()'s networks (model.export.runtimes.attach); first if it covers a batch.
+        self.plan_runtime: PlanStages | None = None
         self.release: dict[str, object] = {}  # name, version, commit of a loaded checkpoint
         self.vae.requires_grad_(False)
         self.eval()
@@ -213,6 +231,7 @@ class WorldDrive(nn.Module):
         self.vae_bf16 = bool(vae)
         self.network_bf16 = bool(vae if networks is None else networks)
         self.plan_graphs = None  # traced at the old precision
+        self.plan_runtime = None  # checked at the old precision
         self.vae.autocast_bf16 = self.vae_bf16
         # Decoding in bf16 amplifies last-bit differences between batch sizes into visible pixel
         # differences, so on CPU (where simulate is not latency-bound) frames decode in fp32.
@@ -221,6 +240,7 @@ class WorldDrive(nn.Module):
     def train(self, mode: bool = True) -> WorldDrive:
         if mode:
             self.plan_graphs = None  # weights are about to change
+            self.plan_runtime = None
         return super().train(mode)
 
     def trace_plan(self, batch_sizes: Iterable[int]) -> None:
@@ -375,21 +395,22 @@ class WorldDrive(nn.Module):
         if not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
             raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
         ego_status = ego_status.to(self.device, torch.float32)
-        graphs = self.plan_graphs
-        if graphs is not None and not graphs.covers(frames.shape[0]):
-            graphs = None  # this batch size runs eagerly
+        runtime, graphs, batch = self.plan_runtime, self.plan_graphs, frames.shape[0]
+        if runtime is not None and runtime.covers(batch):
+            encode, run_planner, reward = runtime.encode, runtime.plan, runtime.reward
+        elif graphs is not None and graphs.covers(batch):
+            encode, run_planner, reward = graphs.encode, graphs.plan, self.reward_tokens
+        else:  # this batch size runs eagerly
+            encode, run_planner, reward = self.encode_history, self.run_planner, self.reward_tokens
         start = time.perf_counter()
-        adapted = graphs.encode(frames) if graphs is not None else self.encode_history(frames)
+        adapted = encode(frames)
         self._sync()
         encoded = time.perf_counter()
-        if graphs is not None:
-            planner_out = graphs.plan(adapted, ego_status)
-        else:
-            planner_out = self.run_planner(adapted, ego_status)
+        planner_out = run_planner(adapted, ego_status)
         top = select_top_k(planner_out, self.anchors, k)
         self._sync()
         planned = time.perf_counter()
-        rewards = self.reward_candidates(planner_out, top.anchors, top.offsets)
+        rewards = reward(planner_out.visual_tokens, top.anchors, top.offsets)
         selected = rewards.argmax(dim=1)
         self._sync()
         done = time.perf_counter()
@@ -412,9 +433,15 @@ class WorldDrive(nn.Module):
         self, planner_out: PlannerOutput, anchors: torch.Tensor, offsets: torch.Tensor
     ) -> torch.Tensor:
         """Rewards (B, K) of candidates given by their anchors and offsets (B, K, 8, 3)."""
+        return self.reward_tokens(planner_out.visual_tokens, anchors, offsets)
+
+    def reward_tokens(
+        self, visual_tokens: torch.Tensor, anchors: torch.Tensor, offsets: torch.Tensor
+    ) -> torch.Tensor:
+        """Rewards (B, K) from the planner's visual tokens (B, T, d) and candidates (B, K, 8, 3), eagerly."""
         with self._autocast():
             tokens = self.planner.trajectory_encoder.encode_candidates(anchors, offsets)
-            return self.rewarder(planner_out.visual_tokens, tokens).rewards
+            return self.rewarder(visual_tokens, tokens).rewards
 
     # ----------------------------------------------------------------------------- simulate
     def trajectory_tokens(self, trajectories: torch.Tensor) -> torch.Tensor:
@@ -510,4 +537,4 @@ class WorldDrive(nn.Module):
         return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
-__all__ = ["PlanOutput", "WorldDrive", "default_precision", "fast_bf16"]
+__all__ = ["PlanOutput", "PlanStages", "WorldDrive", "default_precision", "fast_bf16"]
