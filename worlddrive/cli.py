@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 COMMAND_MODULES: tuple[str, ...] = (
     "model.evaluation.cli",  # eval baselines
     "model.training.cli",  # train vae|world-model|planner|rewarder|all, eval plan|world-model
+    "model.export.cli",  # export
     "service.cli",  # serve
     "worker.cli",  # worker
 )

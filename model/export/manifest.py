@@ -122,6 +122,7 @@ def staging_directory(final: Path) -> Path:
 def publish(staging: Path, final: Path, key: Mapping[str, Any]) -> None:
     """Replace ``final`` with the finished ``staging`` directory. If another process published a valid
     export of the same key meanwhile, keep that one."""
+    staging.chmod(0o755)  # mkdtemp's 0700 would hide the export from other users of the checkpoint
     backup = final.with_name(f".{final.name}.old-{os.getpid()}")
     if final.exists():
         os.replace(final, backup)
