@@ -58,6 +58,8 @@ def export_onnx(model: WorldDrive, directory: Path) -> dict[str, Path]:
     Traced at batch 2 and K = 2 (not 1: a size-1 axis can be folded into a constant by the tracer),
     with those axes marked dynamic.
     """
+    import onnx  # the checker; imported here so the torch and TorchScript runtimes never need it
+
     directory.mkdir(parents=True, exist_ok=True)
     stages = build_stages(model)
     inputs = example_inputs(model, batch=2, k=2)
@@ -78,6 +80,7 @@ def export_onnx(model: WorldDrive, directory: Path) -> dict[str, Path]:
                 dynamic_axes=DYNAMIC_AXES[name],
                 do_constant_folding=True,
             )
+            onnx.checker.check_model(str(path), full_check=True)  # a malformed graph fails here, not at load
             paths[name] = path
     return paths
 

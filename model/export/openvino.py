@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.export.onnx import INPUT_NAMES, export_onnx
+from model.export.onnx import INPUT_NAMES, export_onnx, onnx_file
 from model.export.stages import STAGE_NAMES
 from model.planner import PlannerOutput
 from model.worlddrive import WorldDrive
@@ -41,21 +41,26 @@ def ir_file(directory: Path, stage: str) -> Path:
     return directory / f"{stage}.xml"
 
 
-def export_openvino(model: WorldDrive, directory: Path, onnx_directory: Path) -> dict[str, Path]:
-    """Export the ONNX stages into ``onnx_directory`` and convert them to IR (``<stage>.xml`` / ``.bin``)
-    in ``directory``."""
+def convert_onnx(onnx_directory: Path, directory: Path) -> dict[str, Path]:
+    """Convert the ONNX stages in ``onnx_directory`` to IR (``<stage>.xml`` / ``.bin``) in ``directory``."""
     import openvino
 
-    onnx_paths = export_onnx(model, onnx_directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name in STAGE_NAMES:
-            converted = openvino.convert_model(str(onnx_paths[name]))
+            converted = openvino.convert_model(str(onnx_file(onnx_directory, name)))
             openvino.save_model(converted, str(ir_file(directory, name)), compress_to_fp16=False)
             paths[name] = ir_file(directory, name)
     return paths
+
+
+def export_openvino(model: WorldDrive, directory: Path, onnx_directory: Path) -> dict[str, Path]:
+    """Export the ONNX stages into ``onnx_directory`` and convert them into ``directory``."""
+    runtime_version()  # ImportError before the export's work when OpenVINO is not installed
+    export_onnx(model, onnx_directory)
+    return convert_onnx(onnx_directory, directory)
 
 
 class OpenVINOStages:

@@ -187,6 +187,8 @@ def ensure_export(
     try:
         if runtime == "onnxruntime":
             onnx_export.export_onnx(model, staging)
+        elif (source := _valid_onnx_export(model, Path(root), key["weights_sha256"])) is not None:
+            openvino_export.convert_onnx(source, staging)
         else:
             scratch = manifest.staging_directory(directory.with_name(".onnx-for-openvino"))
             try:
@@ -202,6 +204,17 @@ def ensure_export(
     if not check.valid:
         raise RuntimeError(f"export of {runtime} into {directory} did not verify: {check.reason}")
     return ExportResult(runtime, directory, rebuilt=True, reason=reason)
+
+
+def _valid_onnx_export(model: WorldDrive, root: Path, weights: str) -> Path | None:
+    """The ONNX Runtime export beside an OpenVINO one, if it is valid for these weights (its ONNX
+    files are then converted instead of exporting the model a second time)."""
+    try:
+        key = manifest.export_key(model, "onnxruntime", onnx_export.runtime_version(), weights)
+    except ImportError:
+        return None
+    directory = root / "onnxruntime"
+    return directory if manifest.check_export(directory, key).valid else None
 
 
 def _remove(path: Path) -> None:
