@@ -13,7 +13,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-CLI_MODULES = {"model.evaluation.cli", "model.training.cli"}
+CLI_MODULES = {"model.evaluation.cli", "model.export.cli", "model.training.cli"}
 # model.evaluation.pdm <-> model.evaluation.reactive: being broken by the NAVSIM v2 EPDMS work (its
 # owner's change); drop this entry once that lands.
 KNOWN = {("model.evaluation.reactive", "model.evaluation.pdm")}
