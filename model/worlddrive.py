@@ -148,6 +148,8 @@ class WorldDrive(nn.Module):
         self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
         # Another runtime for plan()'s networks (model.export.runtimes.attach); first if it covers a batch.
         self.plan_runtime: PlanStages | None = None
+        # Another runtime for simulate()'s VAE decode (model.export.decode), latents -> frames.
+        self.decode_runtime: Callable[[torch.Tensor], torch.Tensor] | None = None
         self.release: dict[str, object] = {}  # name, version, commit of a loaded checkpoint
         self.vae.requires_grad_(False)
         self.eval()
@@ -232,6 +234,7 @@ class WorldDrive(nn.Module):
         self.network_bf16 = bool(vae if networks is None else networks)
         self.plan_graphs = None  # traced at the old precision
         self.plan_runtime = None  # checked at the old precision
+        self.decode_runtime = None
         self.vae.autocast_bf16 = self.vae_bf16
         # Decoding in bf16 amplifies last-bit differences between batch sizes into visible pixel
         # differences, so on CPU (where simulate is not latency-bound) frames decode in fp32.
@@ -241,6 +244,7 @@ class WorldDrive(nn.Module):
         if mode:
             self.plan_graphs = None  # weights are about to change
             self.plan_runtime = None
+            self.decode_runtime = None
         return super().train(mode)
 
     def trace_plan(self, batch_sizes: Iterable[int]) -> None:
@@ -509,6 +513,8 @@ class WorldDrive(nn.Module):
         # (B, 9, 3, H, W) in [-1, 1]; row by row under bf16 (see generate_latents), else batched.
         if self.vae.decode_bf16:
             video = torch.cat([self.vae.decode(row[None]) for row in latents])
+        elif self.decode_runtime is not None:
+            video = self.decode_runtime(latents)
         else:
             video = self.vae.decode(latents)
         pixels = ((video + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)

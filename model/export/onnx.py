@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -103,6 +104,22 @@ def default_providers(device: torch.device) -> list[str]:
     return [name for name in wanted if name in available]
 
 
+def session(path: Path, threads: int, providers: Sequence[str], spinning: bool = False) -> Any:
+    """An ONNX Runtime session of ``path`` with every graph optimisation, ``threads`` intra-op threads."""
+    import onnxruntime
+
+    options = onnxruntime.SessionOptions()
+    options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
+    options.intra_op_num_threads = max(1, int(threads))
+    options.inter_op_num_threads = 1
+    # Spinning worker threads take a core from everything else on a shared or busy machine (the
+    # service's OMP_WAIT_POLICY=PASSIVE rule for torch, applied here too).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    options.log_severity_level = 3
+    return onnxruntime.InferenceSession(str(path), options, providers=list(providers))
+
+
 class OnnxRuntimeStages:
     """The three stages as ONNX Runtime sessions. ``run`` is thread-safe (ONNX Runtime's rule) and
     releases the GIL, so several /plan workers share one set of sessions."""
@@ -110,22 +127,9 @@ class OnnxRuntimeStages:
     def __init__(
         self, directory: Path, threads: int, providers: Sequence[str], spinning: bool = False
     ) -> None:
-        import onnxruntime
-
-        options = onnxruntime.SessionOptions()
-        options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
-        options.intra_op_num_threads = max(1, int(threads))
-        options.inter_op_num_threads = 1
-        # Spinning worker threads take a core from everything else on a shared or busy machine (the
-        # service's OMP_WAIT_POLICY=PASSIVE rule for torch, applied here too).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        options.log_severity_level = 3
         self.providers = list(providers)
         self.sessions = {
-            name: onnxruntime.InferenceSession(
-                str(onnx_file(directory, name)), options, providers=self.providers
-            )
+            name: session(onnx_file(directory, name), threads, self.providers, spinning)
             for name in STAGE_NAMES
         }
 

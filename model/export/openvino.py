@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.export.onnx import INPUT_NAMES, export_onnx, onnx_file
+from model.export.onnx import export_onnx, onnx_file
 from model.export.stages import STAGE_NAMES
 from model.planner import PlannerOutput
 from model.worlddrive import WorldDrive
@@ -63,65 +63,71 @@ def export_openvino(model: WorldDrive, directory: Path, onnx_directory: Path) ->
     return convert_onnx(onnx_directory, directory)
 
 
+def compile_ir(path: Path, threads: int, devices: Sequence[str]) -> tuple[Any, str]:
+    """``path`` (IR) compiled for the first of ``devices`` that compiles it: (compiled model, device)."""
+    import openvino
+
+    core = openvino.Core()
+    errors = []
+    for device in devices:
+        config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY"}
+        if device == "CPU":
+            config.update(
+                {
+                    "INFERENCE_NUM_THREADS": max(1, int(threads)),
+                    "INFERENCE_PRECISION_HINT": "f32",
+                    "NUM_STREAMS": 1,
+                    # Pinning threads to cores hurts where the cores are shared with other processes.
+                    "ENABLE_CPU_PINNING": False,
+                }
+            )
+        try:
+            return core.compile_model(core.read_model(str(path)), device, config), device
+        except RuntimeError as error:
+            errors.append(f"{device}: {error}")
+    raise RuntimeError(f"OpenVINO compiled {path.name} on none of " + "; ".join(errors))
+
+
+class SingleGraph:
+    """A compiled model as a callable of tensors -> its outputs (one output: that tensor). Each
+    calling thread gets its own ``InferRequest`` (one serves one call at a time)."""
+
+    def __init__(self, compiled: tuple[Any, str], device: torch.device) -> None:
+        self.compiled, self.device_name = compiled
+        self.outputs = len(self.compiled.outputs)
+        self.torch_device = device
+        self._local = threading.local()
+
+    def run(self, tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        request = getattr(self._local, "request", None)
+        if request is None:
+            request = self._local.request = self.compiled.create_infer_request()
+        request.infer([t.detach().to("cpu", torch.float32).contiguous().numpy() for t in tensors])
+        # Copied: the request reuses its output buffers on the next call.
+        return [torch.from_numpy(np.array(request.get_output_tensor(i).data)) for i in range(self.outputs)]
+
+    def __call__(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return self.run(tensors)[0].to(self.torch_device)
+
+
 class OpenVINOStages:
     """The three stages compiled by OpenVINO for the first device of ``devices`` that compiles."""
 
     def __init__(self, directory: Path, threads: int, devices: Sequence[str]) -> None:
-        import openvino
-
-        core = openvino.Core()
-        errors = []
-        for device in devices:
-            config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY"}
-            if device == "CPU":
-                config.update(
-                    {
-                        "INFERENCE_NUM_THREADS": max(1, int(threads)),
-                        "INFERENCE_PRECISION_HINT": "f32",
-                        "NUM_STREAMS": 1,
-                        # Pinning threads to cores hurts where the cores are shared with other processes.
-                        "ENABLE_CPU_PINNING": False,
-                    }
-                )
-            try:
-                self.compiled = {
-                    name: core.compile_model(core.read_model(str(ir_file(directory, name))), device, config)
-                    for name in STAGE_NAMES
-                }
-            except RuntimeError as error:
-                errors.append(f"{device}: {error}")
-                continue
-            self.device = device
-            break
-        else:
-            raise RuntimeError("OpenVINO compiled on none of " + "; ".join(errors))
-        self._local = threading.local()
-
-    def _requests(self) -> dict[str, Any]:
-        requests = getattr(self._local, "requests", None)
-        if requests is None:
-            requests = {name: compiled.create_infer_request() for name, compiled in self.compiled.items()}
-            self._local.requests = requests
-        return requests
-
-    def _run(self, stage: str, tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        request = self._requests()[stage]
-        feed = {
-            name: tensor.detach().to("cpu", torch.float32).contiguous().numpy()
-            for name, tensor in zip(INPUT_NAMES[stage], tensors, strict=True)
-        }
-        request.infer(feed)
-        count = len(self.compiled[stage].outputs)
-        # Copied: the request reuses its output buffers on the next call.
-        return [torch.from_numpy(np.array(request.get_output_tensor(i).data)) for i in range(count)]
+        self.graphs = {}
+        for name in STAGE_NAMES:
+            compiled = compile_ir(ir_file(directory, name), threads, devices)
+            self.graphs[name] = SingleGraph(compiled, torch.device("cpu"))
+            devices = [compiled[1]]  # every stage on the device the first one compiled for
+        self.device = devices[0]
 
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
-        return self._run("encoders", (frames,))[0]
+        return self.graphs["encoders"].run((frames,))[0]
 
     def plan(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
-        return PlannerOutput(*self._run("planner", (adapted, ego_status)))
+        return PlannerOutput(*self.graphs["planner"].run((adapted, ego_status)))
 
     def reward(
         self, visual_tokens: torch.Tensor, anchors: torch.Tensor, offsets: torch.Tensor
     ) -> torch.Tensor:
-        return self._run("rewarder", (visual_tokens, anchors, offsets))[0]
+        return self.graphs["rewarder"].run((visual_tokens, anchors, offsets))[0]
