@@ -276,6 +276,20 @@ def attach(model: WorldDrive, runtime: PlanRuntime | None) -> None:
 
 
 # ----------------------------------------------------------------------------- choosing
+RUNTIME_SETTINGS = ("auto", *RUNTIMES)
+
+
+def candidates_for(setting: str, torchscript: bool = True) -> list[str]:
+    """The candidates of a runtime setting: ``auto`` is every runtime (TorchScript only when
+    ``torchscript`` allows it), a name is that runtime alone. :func:`choose_runtime` adds ``torch``
+    as the fallback either way."""
+    if setting == "auto":
+        return [name for name in RUNTIMES if torchscript or name != "torchscript"]
+    if setting not in RUNTIMES:
+        raise ValueError(f"unknown plan runtime {setting!r}; expected one of {', '.join(RUNTIME_SETTINGS)}")
+    return [setting]
+
+
 @dataclass
 class CandidateReport:
     """One candidate of :func:`choose_runtime`: ``status`` is chosen, ok, missing, failed_load or
