@@ -47,6 +47,10 @@ from model.worlddrive import WorldDrive
 log = logging.getLogger(__name__)
 
 RUNTIMES = ("torch", "torchscript", "onnxruntime", "openvino")
+STAGE_ORDER = ("encoders", "planner", "rewarder")
+TIMED_STAGES = (*STAGE_ORDER, "total")
+# A per-stage mix of runtimes serves only if its predicted total is this much below the best single one.
+MIX_GAIN = 0.05
 EXPORTED = ("onnxruntime", "openvino")
 
 
@@ -336,22 +340,75 @@ def time_runtimes(
     k: int,
     rounds: int = 7,
     warmup: int = 2,
-) -> list[float]:
-    """Median wall milliseconds of ``model.plan`` with each runtime, the runtimes interleaved call by
-    call, so load that comes and goes on a shared machine falls on all of them alike."""
+) -> list[dict[str, float]]:
+    """Median wall milliseconds per stage (``encoders``, ``planner``, ``rewarder``, ``total``) of
+    ``model.plan`` with each runtime, the runtimes interleaved call by call, so load that comes and
+    goes on a shared machine falls on all of them alike."""
     previous = model.plan_runtime
-    samples: list[list[float]] = [[] for _ in runtimes]
+    samples: list[dict[str, list[float]]] = [{stage: [] for stage in TIMED_STAGES} for _ in runtimes]
     try:
         for round_index in range(warmup + rounds):
             for index, runtime in enumerate(runtimes):
                 model.plan_runtime = runtime
-                start = time.perf_counter()
-                model.plan(frames, ego, k=k)
+                timing = model.plan(frames, ego, k=k).timing_ms
                 if round_index >= warmup:
-                    samples[index].append((time.perf_counter() - start) * 1e3)
+                    for stage in TIMED_STAGES:
+                        samples[index][stage].append(timing[stage])
     finally:
         model.plan_runtime = previous
-    return [statistics.median(values) for values in samples]
+    return [{stage: statistics.median(values) for stage, values in row.items()} for row in samples]
+
+
+class MixedRuntime(PlanRuntime):
+    """Each stage on the runtime that ran it fastest (all of one precision, each checked alone)."""
+
+    name = "mixed"
+
+    def __init__(self, model: WorldDrive, parts: dict[str, PlanRuntime]) -> None:
+        super().__init__(model)
+        self.parts = parts
+
+    @property
+    def precision(self) -> str:
+        return self.parts["encoders"].precision
+
+    def covers(self, batch: int) -> bool:
+        return all(part.covers(batch) for part in self.parts.values())
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.parts["encoders"].encode(frames)
+
+    def plan(self, adapted: torch.Tensor, ego_status: torch.Tensor) -> PlannerOutput:
+        return self.parts["planner"].plan(adapted, ego_status)
+
+    def reward(
+        self, visual_tokens: torch.Tensor, anchors: torch.Tensor, offsets: torch.Tensor
+    ) -> torch.Tensor:
+        return self.parts["rewarder"].reward(visual_tokens, anchors, offsets)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "precision": self.precision,
+            "stages": {stage: part.describe() for stage, part in self.parts.items()},
+        }
+
+
+def _mix(
+    model: WorldDrive, built: dict[str, PlanRuntime], timings: dict[str, dict[str, float]], best: str
+) -> MixedRuntime | None:
+    """The per-stage fastest runtimes of ``best``'s precision, if that saves at least MIX_GAIN of
+    ``best``'s total; else None."""
+    same = [name for name in timings if built[name].precision == built[best].precision]
+    parts = {stage: min(same, key=lambda n: timings[n][stage]) for stage in STAGE_ORDER}
+    if set(parts.values()) == {best}:
+        return None
+    predicted = timings[best]["total"] - sum(
+        timings[best][stage] - timings[parts[stage]][stage] for stage in STAGE_ORDER
+    )
+    if predicted > (1 - MIX_GAIN) * timings[best]["total"]:
+        return None
+    return MixedRuntime(model, {stage: built[name] for stage, name in parts.items()})
 
 
 def choose_runtime(
@@ -364,12 +421,15 @@ def choose_runtime(
     providers: dict[str, Sequence[str]] | None = None,
     parity_scenes: int = 4,
     rounds: int = 7,
+    allow_mix: bool = True,
     log_fn: Callable[[str], None] | None = None,
 ) -> RuntimeChoice:
     """Build, check and time ``candidates`` (see the module docstring); the fastest that passes serves.
 
     ``torch`` is always a candidate (the reference, and the fallback when every other one fails). A
-    single candidate is built and checked, not timed.
+    single candidate is built and checked, not timed. With ``allow_mix``, when the stages' fastest
+    runtimes differ and together beat the fastest single runtime by MIX_GAIN, that per-stage mix is
+    checked for parity, timed against it and serves if it is faster (``mixed``).
     """
     names = list(dict.fromkeys(["torch", *candidates])) if "torch" not in candidates else list(candidates)
     reports: dict[str, CandidateReport] = {}
@@ -416,13 +476,33 @@ def choose_runtime(
         batch = min(batch_sizes)
         timing_frames = frames[:1].expand(batch, -1, -1, -1, -1).contiguous()
         timing_ego = ego[:1].expand(batch, -1).contiguous()
-        medians = time_runtimes(
+        timed = time_runtimes(
             model, [built[n] for n in passing], timing_frames, timing_ego, k=k, rounds=rounds
         )
-        for name, median in zip(passing, medians, strict=True):
-            reports[name].median_ms = median
-        best = min(passing, key=lambda n: reports[n].median_ms or float("inf"))
-        reports[best].reason = f"fastest median at batch {batch}, {torch.get_num_threads()} thread(s)"
+        timings = dict(zip(passing, timed, strict=True))
+        for name, timing in timings.items():
+            reports[name].median_ms = timing["total"]
+            reports[name].info["stage_median_ms"] = timing
+        best = min(passing, key=lambda n: timings[n]["total"])
+        where = f"at batch {batch}, {torch.get_num_threads()} thread(s)"
+        reports[best].reason = f"fastest median {where}"
+        mixed = _mix(model, built, timings, best) if allow_mix else None
+        if mixed is not None:
+            parity = check_parity(model, mixed, frames, ego, k=k)
+            (mixed_timing, best_timing) = time_runtimes(
+                model, [mixed, built[best]], timing_frames, timing_ego, k=k, rounds=rounds
+            )
+            parts = ", ".join(f"{stage} on {part.name}" for stage, part in mixed.parts.items())
+            report = CandidateReport(
+                "mixed", "ok", parts, mixed_timing["total"], parity.summary(), mixed.describe()
+            )
+            if parity.passed and mixed_timing["total"] < best_timing["total"]:
+                report.reason = (
+                    f"{parts}: each stage on its fastest runtime {where}; re-timed side by side "
+                    f"{mixed_timing['total']:.2f} ms against {best}'s {best_timing['total']:.2f} ms"
+                )
+                reports["mixed"], built["mixed"], best = report, mixed, "mixed"
+                names.append("mixed")
     else:
         best = passing[0] if passing else "torch"
         if best not in built:  # unreachable in practice: eager PyTorch always builds

@@ -136,7 +136,7 @@ def test_weights_digest_changes_with_any_tensor():
 # ----------------------------------------------------------------------------- choosing
 def test_auto_serves_a_runtime_that_passed_parity_and_says_why(shipped, export_root):
     choice = runtimes.choose_runtime(
-        shipped, runtimes.RUNTIMES, export_root=export_root, parity_scenes=2, rounds=2
+        shipped, runtimes.RUNTIMES, export_root=export_root, parity_scenes=2, rounds=2, allow_mix=False
     )
     by_name = {c.name: c for c in choice.candidates}
     assert by_name[choice.name].status == "chosen" and by_name[choice.name].reason
@@ -189,3 +189,26 @@ def test_a_runtime_that_fails_to_load_falls_back(shipped, export_root, tmp_path)
     by_name = {c.name: c for c in choice.candidates}
     assert by_name["onnxruntime"].status == "failed_load" and by_name["onnxruntime"].reason
     assert choice.name == "torch"
+
+
+def test_a_per_stage_mix_computes_the_same_plans(shipped, scenes, export_root):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("openvino")
+    ort = runtimes.build_runtime(shipped, "onnxruntime", export_root=export_root)
+    ov = runtimes.build_runtime(shipped, "openvino", export_root=export_root)
+    mixed = runtimes.MixedRuntime(shipped, {"encoders": ov, "planner": ort, "rewarder": ov})
+    frames, ego = scenes
+    assert parity.check_parity(shipped, mixed, frames, ego, k=5).passed
+    assert mixed.describe()["stages"]["encoders"]["name"] == "openvino"
+
+
+def test_a_mix_is_proposed_only_when_its_stages_save_enough(shipped):
+    built = {name: runtimes.PlanRuntime(shipped) for name in ("a", "b")}
+    fast_encoder = {"encoders": 5.0, "planner": 9.0, "rewarder": 9.0, "total": 23.0}
+    fast_rest = {"encoders": 10.0, "planner": 5.0, "rewarder": 5.0, "total": 20.0}
+    mixed = runtimes._mix(shipped, built, {"a": fast_encoder, "b": fast_rest}, best="b")
+    assert (
+        mixed is not None and mixed.parts["encoders"] is built["a"] and mixed.parts["planner"] is built["b"]
+    )
+    close = {**fast_encoder, "encoders": 9.8, "total": 27.8}  # saves 0.2 of 20 ms: below MIX_GAIN
+    assert runtimes._mix(shipped, built, {"a": close, "b": fast_rest}, best="b") is None
