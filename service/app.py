@@ -38,7 +38,7 @@ from service.metrics import PlanMetrics, new_registry
 from service.planner import PlanService
 from service.request_ids import add_request_ids
 from service.schemas import PlanJsonRequest
-from service.settings import Settings
+from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from service.app import create_app
     from service.request_ids import RequestIdFilter
-    from service.settings import Settings
+    from worlddrive.settings import Settings
 
     logging.basicConfig(
         level=args.log_level.upper(),

@@ -24,8 +24,14 @@ from service.batcher import Rejected
 from service.errors import ApiError, error_responses, invalid_input
 from service.planner import PlanInput, PlanResult, PlanService
 from service.render import render_candidates
-from service.schemas import MULTIPART_SCHEMA, SUB_SCORE_NAMES, EgoStatusIn, PlanJsonRequest, PlanResponse
-from service.settings import MAX_K
+from service.schemas import (
+    MAX_K,
+    MULTIPART_SCHEMA,
+    SUB_SCORE_NAMES,
+    EgoStatusIn,
+    PlanJsonRequest,
+    PlanResponse,
+)
 from service.uploads import (
     JSON,
     MULTIPART,

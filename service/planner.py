@@ -26,8 +26,9 @@ from service.batcher import BatchCostModel, BatchStats, MicroBatcher, RecentTime
 from service.loop_lag import LoopLagMonitor
 from service.metrics import PlanMetrics
 from service.request_ids import current_request_id
-from service.schemas import SUB_SCORE_NAMES
-from service.settings import MAX_K, Settings
+from service.schemas import MAX_K, SUB_SCORE_NAMES
+from worlddrive.loading import load_model
+from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -63,20 +64,8 @@ class PlanEngine:
     @classmethod
     def load(cls, settings: Settings) -> PlanEngine:
         """Load the configured checkpoint, the shipped one, or (with a warning) a random-init preset."""
-        from model.worlddrive import WorldDrive
-
         checkpoint = settings.resolved_checkpoint()
-        if checkpoint is not None:
-            log.info("loading checkpoint %s", checkpoint)
-            model = WorldDrive.from_pretrained(checkpoint)
-        else:
-            log.warning(
-                "no checkpoint (WORLDDRIVE_CHECKPOINT unset and checkpoints/worlddrive-cpu absent): "
-                "serving a RANDOM-INIT %r model; its plans are meaningless",
-                settings.preset,
-            )
-            model = WorldDrive.from_preset(settings.preset, seed=settings.seed)
-        return cls(model, checkpoint)
+        return cls(load_model(checkpoint, settings.preset, settings.seed), checkpoint)
 
     @property
     def preset(self) -> str:
@@ -144,6 +133,8 @@ class PlanService:
     name = "planner"
 
     def __init__(self, settings: Settings, metrics: PlanMetrics, model: Any | None = None) -> None:
+        if settings.default_k > MAX_K:
+            raise ValueError(f"WORLDDRIVE_DEFAULT_K={settings.default_k} is above the largest k, {MAX_K}")
         self.settings = settings
         self.metrics = metrics
         self._preloaded_model = model

@@ -11,12 +11,13 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from model.types import DRIVING_COMMANDS, NUM_HISTORY_FRAMES, NUM_POSES, EgoStatus, InvalidInputError
-from service.settings import MAX_K
+from model.worlddrive import MAX_TOP_K
 from service.uploads import FRAMES_PART_SCHEMA
 
 DrivingCommand = Literal["left", "straight", "right", "unknown"]
 assert tuple(DrivingCommand.__args__) == DRIVING_COMMANDS  # type: ignore[attr-defined]
 
+MAX_K = MAX_TOP_K  # the largest k a request may ask: the model's own limit
 SUB_SCORE_NAMES = ("imitation", "nc", "dac", "ttc", "comfort", "ep")
 Pose = tuple[float, float, float]
 

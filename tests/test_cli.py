@@ -27,3 +27,12 @@ def test_without_the_tools_package_serve_and_worker_remain(monkeypatch, capsys):
     assert cli.parser.parse_args(["worker"]).command == "worker"
     assert main([]) == 2
     assert "loadtest" not in capsys.readouterr().out
+
+
+def test_building_the_command_line_imports_no_torch():
+    """``worlddrive --help`` stays fast: only the handlers import the model, the app and the worker."""
+    import subprocess
+
+    code = "import sys; from worlddrive.cli import build_cli; build_cli(); print('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "False", result.stderr

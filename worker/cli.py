@@ -1,7 +1,8 @@
 """``worlddrive worker``: a standalone simulation worker.
 
-Options default to the service's ``WORLDDRIVE_*`` settings (service/settings.py), so a worker started
-beside ``worlddrive serve`` uses the same queue, model and policy. Heavy imports live in the handlers.
+Options default to the ``WORLDDRIVE_*`` settings both deployables share (``worlddrive/settings.py``),
+so a worker started beside ``worlddrive serve`` uses the same queue, model and policy. Heavy imports
+live in the handlers, so ``worlddrive --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -56,8 +57,8 @@ def _model_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _settings_with(args: argparse.Namespace):
-    """The service settings with the command line's overrides applied."""
-    from service.settings import Settings
+    """The shared settings with the command line's overrides applied."""
+    from worlddrive.settings import Settings
 
     overrides = {
         "queue_url": args.queue_url,

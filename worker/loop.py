@@ -20,17 +20,33 @@ import secrets
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from worker.jobs import ErrorCode, JobSpec, Lease, SimulationInput
 from worker.queue import JobQueue, QueueUnavailableError
-from worker.runner import BatchRunner
 from worker.video import encode_mp4
 
 log = logging.getLogger(__name__)
+
+StepCallback = Callable[[int, int], None]
+
+
+class BatchRunner(Protocol):
+    """Turns a batch of compatible jobs into videos (:class:`worker.runner.ModelRunner` with the model).
+    ``on_step(step, total)`` is called after every denoising step; an exception raised inside it
+    aborts the batch."""
+
+    preset: str
+
+    def __call__(
+        self, specs: Sequence[JobSpec], inputs: Sequence[SimulationInput], on_step: StepCallback
+    ) -> np.ndarray:
+        """Returns (B, T, H, W, 3) uint8 frames, one video per job, in order."""
+        ...
 
 
 def default_worker_id() -> str:

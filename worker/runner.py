@@ -1,39 +1,29 @@
-"""What the worker runs for a batch: the WorldDrive model's ``simulate`` (TA-DiT denoising + VAE decode)."""
+"""What the worker runs for a batch: the WorldDrive model's ``simulate`` (TA-DiT denoising + VAE decode).
+
+:class:`ModelRunner` implements :class:`worker.loop.BatchRunner`. The loop does not import this
+module, so the job loop (and ``worlddrive --help``, which lists the benchmarks built on it) loads no
+torch.
+"""
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
+import torch
 
+from model.worlddrive import WorldDrive
 from worker.jobs import JobSpec, SimulationInput
-
-log = logging.getLogger(__name__)
-
-StepCallback = Callable[[int, int], None]
-
-
-class BatchRunner(Protocol):
-    """Turns a batch of compatible jobs into videos. ``on_step(step, total)`` is called after every
-    denoising step; an exception raised inside it aborts the batch."""
-
-    preset: str
-
-    def __call__(
-        self, specs: Sequence[JobSpec], inputs: Sequence[SimulationInput], on_step: StepCallback
-    ) -> np.ndarray:
-        """Returns (B, T, H, W, 3) uint8 frames, one video per job, in order."""
-        ...
+from worker.loop import StepCallback
+from worlddrive.loading import load_model
 
 
 class ModelRunner:
     """Runs ``WorldDrive.simulate`` on one batch; rows keep their own seeds, so batching does not change
     any job's video."""
 
-    def __init__(self, model) -> None:  # model: model.worlddrive.WorldDrive (imported lazily)
+    def __init__(self, model: WorldDrive) -> None:
         self.model = model
         self.preset = str(model.config.preset)
 
@@ -41,25 +31,17 @@ class ModelRunner:
     def load(
         cls, checkpoint: str | Path | None, preset: str, seed: int = 0, device: str = "cpu"
     ) -> ModelRunner:
-        """The checkpoint's model, or (with a warning) a seeded random-init model of ``preset``, as the
-        planning service loads it."""
-        from model.worlddrive import WorldDrive
-
-        if checkpoint is not None:
-            log.info("loading checkpoint %s", checkpoint)
-            return cls(WorldDrive.from_pretrained(checkpoint, device=device))
-        log.warning("no checkpoint given: simulating with a random-init %r model (seed %d)", preset, seed)
-        return cls(WorldDrive.from_preset(preset, seed=seed, device=device))
+        """A runner around :func:`worlddrive.loading.load_model`, the loader the service uses too."""
+        return cls(load_model(checkpoint, preset, seed, device))
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return tuple(self.model.world_model_image_size)
+        height, width = self.model.world_model_image_size
+        return int(height), int(width)
 
     def __call__(
         self, specs: Sequence[JobSpec], inputs: Sequence[SimulationInput], on_step: StepCallback
     ) -> np.ndarray:
-        import torch
-
         steps = {spec.steps for spec in specs}
         if len(steps) != 1:
             raise ValueError(f"a batch needs one step count, got {sorted(steps)}")

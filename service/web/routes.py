@@ -28,7 +28,7 @@ from model.data.sample import DrivingSample
 from model.evaluation.pictures import to_png
 from model.types import NUM_HISTORY_FRAMES, NUM_POSES, validate_trajectory
 from service.errors import ApiError, error_responses, invalid_input
-from service.settings import MAX_K
+from service.schemas import MAX_K
 from service.uploads import decode_base64, decode_image
 from service.web import plots
 from service.web.scenes import FRAME_HEIGHT, FRAME_WIDTH, load_scene, scene_ids, scene_index

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from service.app import create_app
-from service.settings import Settings
+from worlddrive.settings import Settings
 
 EGO = {"velocity": [8.0, 0.0], "acceleration": [0.3, 0.0], "driving_command": "straight"}
 # A budget no loaded CI machine misses, so functional tests never see load shedding.

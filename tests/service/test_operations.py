@@ -213,7 +213,7 @@ def test_api_keys_guard_every_route_but_the_probes(model, caplog):
 
 
 def test_api_keys_from_the_environment(monkeypatch):
-    from service.settings import Settings
+    from worlddrive.settings import Settings
 
     monkeypatch.setenv("WORLDDRIVE_API_KEYS", f" {KEY} , second-key-abcdef ,")
     keys = [key.get_secret_value() for key in Settings(_env_file=None).api_keys]

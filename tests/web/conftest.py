@@ -17,7 +17,7 @@ from live_server import live_server  # noqa: E402
 def base_url(tmp_path_factory):
     """A started WorldDrive server on a free port: random-init cpu model, SQLite jobs, its own worker."""
     from service.app import create_app
-    from service.settings import Settings
+    from worlddrive.settings import Settings
 
     settings = Settings(
         _env_file=None,

@@ -144,7 +144,7 @@ def test_entry_point_is_an_installed_console_script_with_valid_arguments() -> No
 
 def test_healthcheck_probes_readyz_on_the_served_port() -> None:
     from service.app import create_app
-    from service.settings import Settings
+    from worlddrive.settings import Settings
 
     steps = stages()[-1]["steps"]
     healthcheck = next(args for name, args in steps if name == "HEALTHCHECK")
@@ -168,7 +168,7 @@ def test_runs_as_a_created_non_root_user_and_offers_both_variants() -> None:
 
 
 def test_compose_has_the_api_two_workers_and_redis_with_real_commands_and_settings() -> None:
-    from service.settings import Settings
+    from worlddrive.settings import Settings
 
     compose = yaml.safe_load((ROOT / "compose.yaml").read_text())
     services = compose["services"]

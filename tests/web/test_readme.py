@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from service.settings import Settings
-from service.settings_doc import markdown_table, readme_table
+from worlddrive.settings import Settings
+from worlddrive.settings_doc import markdown_table, readme_table
 
 README = Path(__file__).parents[2] / "README.md"
 
@@ -26,7 +26,7 @@ def code_block(language: str, containing: str) -> str:
 
 def test_configuration_table_is_generated_from_the_settings() -> None:
     table = readme_table(README.read_text())
-    assert table == markdown_table(), "run: python -m service.settings_doc README.md"
+    assert table == markdown_table(), "run: python -m worlddrive.settings_doc README.md"
     for name in Settings.model_fields:
         assert f"`WORLDDRIVE_{name.upper()}`" in table
 

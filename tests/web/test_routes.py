@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from service.app import create_app
-from service.settings import Settings
+from worlddrive.settings import Settings
 
 KEY = "web-test-key-1234"
 CANDIDATES = [[[2.0 * (i + 1), 0.2 * i * k, 0.01 * k] for i in range(8)] for k in range(3)]

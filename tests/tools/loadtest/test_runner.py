@@ -137,8 +137,8 @@ def test_latency_counts_from_the_intended_send_time() -> None:
 def test_loadtest_command_against_the_real_service(tmp_path) -> None:
     """`worlddrive loadtest --sweep` with benchmark inputs against the real app and worker: report + plot."""
     from service.app import create_app
-    from service.settings import Settings
     from worlddrive.cli import main
+    from worlddrive.settings import Settings
 
     settings = Settings(
         _env_file=None,

@@ -1,8 +1,11 @@
-"""Service settings, read once from ``WORLDDRIVE_*`` environment variables (and an optional ``.env``).
+"""The settings of both deployables, ``worlddrive serve`` and ``worlddrive worker``, read from
+``WORLDDRIVE_*`` environment variables (and an optional ``.env``).
 
 Every field is ``WORLDDRIVE_<FIELD NAME IN CAPITALS>``, e.g. ``WORLDDRIVE_MAX_BATCH_SIZE=1`` turns
-batching off and ``WORLDDRIVE_API_KEYS=key-a,key-b`` turns API keys on. Other parts of the service
-(the simulation jobs) add their own fields here.
+batching off and ``WORLDDRIVE_API_KEYS=key-a,key-b`` turns API keys on. The worker reads the same
+fields (queue, model, ``simulation_*``), so a worker started beside the service uses its queue and
+model. The README's settings table is generated from this class (:mod:`worlddrive.settings_doc`).
+This module imports no torch: ``worlddrive --help`` and the table generator stay fast.
 """
 
 from __future__ import annotations
@@ -15,11 +18,10 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 # The checkpoint `make run` serves when WORLDDRIVE_CHECKPOINT is unset (shipped by the training issue).
 DEFAULT_CHECKPOINT = Path("checkpoints/worlddrive-cpu")
-MAX_K = 16  # candidates a client may ask for, the issue's 1..16
 
 
 class Settings(BaseSettings):
-    """Effective configuration of one service process."""
+    """Effective configuration of one service or worker process."""
 
     model_config = SettingsConfigDict(
         env_prefix="WORLDDRIVE_", env_file=".env", env_file_encoding="utf-8", extra="ignore"
@@ -36,13 +38,14 @@ class Settings(BaseSettings):
     torch_threads: int = Field(
         default=1,
         ge=1,
-        description="torch intra-op threads of the serving process, shared by its /plan workers (default "
-        "sized for 2 cores: 2 workers x 1 thread)",
+        description="torch intra-op threads of the serving process, shared by its /plan workers: give "
+        "cores / plan_workers threads, so the workers do not oversubscribe the CPU",
     )
     autocast_bf16: bool | Literal["auto"] = Field(
         default="auto",
-        description="bf16 autocast for /plan: true, false, or auto (on CUDA and where the CPU has AMX tiles "
-        "or AVX512-BF16: there it was 1.3-1.8x faster than fp32 at batch 1-8; off on other CPUs)",
+        description="bf16 autocast for /plan: true, false, or auto (on on CUDA and on CPUs with native bf16 "
+        "matrix instructions, AMX tiles or AVX512-BF16, where it is faster than fp32; off on other CPUs, "
+        "where bf16 is emulated and slower)",
     )
     plan_torchscript: bool = Field(
         default=True,
@@ -55,8 +58,8 @@ class Settings(BaseSettings):
         ge=0,
         le=19,
         description="niceness added to the /plan inference threads, so the event loop (HTTP parsing, "
-        "decoding, 503 answers) runs first on a saturated CPU; 0 by default: 5 raised p99 on the 2-core "
-        "machine",
+        "decoding, 503 answers) runs first on a saturated CPU; 0 by default, because a niced worker also "
+        "yields to everything else on the machine and its batches, hence the tail latency, grow",
     )
 
     # --- /plan latency and batching ---
@@ -86,8 +89,8 @@ class Settings(BaseSettings):
         ge=0.0,
         le=1.0,
         description="quantile of recent batch times that admission control and shedding predict with: "
-        "higher refuses earlier (fewer late answers, more 503s); the median refused requests that would "
-        "have made it less often on the 2-core machine",
+        "higher refuses earlier (fewer late answers, more 503s), lower admits more (fewer 503s, more "
+        "answers past the deadline)",
     )
     loop_lag_shedding: bool = Field(
         default=True,
@@ -99,7 +102,10 @@ class Settings(BaseSettings):
     )
     retry_after_s: int = Field(default=1, ge=1, description="Retry-After sent with 503 answers")
     default_k: int = Field(
-        default=5, ge=1, le=MAX_K, description="candidates returned when a request gives no k"
+        default=5,
+        ge=1,
+        description="candidates returned when a request gives no k; at most the largest k a request may ask "
+        "(the model's MAX_TOP_K, checked at start-up)",
     )
     warmup: bool = Field(default=True, description="run every batch size once before reporting ready")
 
@@ -123,7 +129,7 @@ class Settings(BaseSettings):
     )
     drain_timeout_s: float = Field(default=10.0, ge=0, description="how long shutdown waits for queued work")
 
-    # --- /simulate jobs (worker/, service/simulate.py) ---
+    # --- /simulate jobs (service/simulate, worker/) ---
     queue_url: str | None = Field(
         default=None,
         description="simulation job queue: redis://host:6379/0 (Redis Streams, scale-out) or "
