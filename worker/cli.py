@@ -9,11 +9,19 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
+import threading
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # imported by the handlers only: pydantic-settings, torch and the model are slow
+    from worker.loop import SimulationWorker
+    from worlddrive.cli import CommandLine
+    from worlddrive.settings import Settings
 
 
-def register(cli) -> None:
+def register(cli: CommandLine) -> None:
     """Add the worker's commands to the ``worlddrive`` command line."""
     worker = cli.add_command(
         "worker",
@@ -56,7 +64,7 @@ def _model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device")
 
 
-def _settings_with(args: argparse.Namespace):
+def _settings_with(args: argparse.Namespace) -> Settings:
     """The shared settings with the command line's overrides applied."""
     from worlddrive.settings import Settings
 
@@ -111,11 +119,8 @@ def _worker(args: argparse.Namespace) -> int:
     return 0
 
 
-def _stop_when_orphaned(worker) -> None:
+def _stop_when_orphaned(worker: SimulationWorker) -> None:
     """Stop ``worker`` once its parent is gone (a service killed with SIGKILL cannot stop its child)."""
-    import os
-    import threading
-
     parent = os.getppid()
 
     def watch() -> None:

@@ -8,8 +8,8 @@ import pytest
 
 from tools.testkit import delete_prefix, redis_test_url, unique_prefix
 from worker.queue import JobQueue, QueueConfig
-from worker.redis_queue import RedisJobQueue
-from worker.sqlite_queue import SQLiteJobQueue
+from worker.queue.redis import RedisJobQueue
+from worker.queue.sqlite import SQLiteJobQueue
 
 QueueFactory = Callable[..., JobQueue]
 

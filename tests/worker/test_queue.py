@@ -11,7 +11,7 @@ import pytest
 from tools.testkit import sample_input
 from worker.jobs import ErrorCode, JobSpec, JobStatus
 from worker.queue import IdempotencyConflictError, JobQueue, QueueUnavailableError, open_queue
-from worker.redis_queue import RedisJobQueue
+from worker.queue.redis import RedisJobQueue
 
 SPEC = JobSpec(preset="cpu", height=16, width=24, steps=4, seed=0, fps=2.0)
 
@@ -304,7 +304,7 @@ def test_state_survives_reopening(make_queue) -> None:
 def test_a_job_table_of_an_earlier_version_is_migrated(tmp_path) -> None:
     import sqlite3
 
-    from worker.sqlite_queue import ADDED_COLUMNS, SCHEMA, SQLiteJobQueue
+    from worker.queue.sqlite import ADDED_COLUMNS, SCHEMA, SQLiteJobQueue
 
     old_schema = SCHEMA.replace(",\n    request_id TEXT", "")
     assert "request_id" not in old_schema and set(ADDED_COLUMNS) == {"request_id"}
@@ -333,7 +333,7 @@ def test_unreachable_redis_raises_queue_unavailable() -> None:
 
 
 def test_open_queue_picks_the_backend(tmp_path) -> None:
-    from worker.sqlite_queue import SQLiteJobQueue
+    from worker.queue.sqlite import SQLiteJobQueue
 
     assert isinstance(open_queue(None, tmp_path), SQLiteJobQueue)
     assert isinstance(open_queue("redis://127.0.0.1:6379/15", tmp_path), RedisJobQueue)
@@ -376,4 +376,21 @@ def test_every_observed_transition_is_in_the_table(make_queue) -> None:
     ]  # fmt: skip
     assert all(
         not TRANSITIONS[status] for status in (JobStatus.FAILED, JobStatus.CANCELED, JobStatus.EXPIRED)
+    )
+
+
+def test_the_redis_scripts_are_lua_files_shipped_as_package_data() -> None:
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    from worker.queue.redis import SCRIPT_NAMES, SCRIPTS
+
+    root = Path(__file__).parents[2]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["*"]
+    lua = sorted((root / "worker" / "queue" / "lua").glob("*.lua"))
+    assert {path.stem for path in lua} == {"prelude", *SCRIPT_NAMES}
+    assert all(any(fnmatch.fnmatch(path.name, pattern) for pattern in patterns) for path in lua)
+    assert all(
+        script.startswith("-- Shared helpers") and "redis.call" in script for script in SCRIPTS.values()
     )

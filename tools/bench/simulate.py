@@ -20,11 +20,11 @@ from worker.queue import JobQueue, QueueConfig
 def _open(args: argparse.Namespace, directory: Path) -> tuple[JobQueue, str | None]:
     if args.backend == "redis":
         from tools.testkit import unique_prefix
-        from worker.redis_queue import RedisJobQueue
+        from worker.queue.redis import RedisJobQueue
 
         prefix = unique_prefix()
         return RedisJobQueue(args.redis_url, QueueConfig(), prefix=prefix), prefix
-    from worker.sqlite_queue import SQLiteJobQueue
+    from worker.queue.sqlite import SQLiteJobQueue
 
     return SQLiteJobQueue(directory / "jobs.db", directory / "videos"), None
 

@@ -26,7 +26,13 @@ from worker.jobs import (
     new_job_id,
     new_lease_token,
 )
-from worker.queue import IdempotencyConflictError, JobQueue, QueueConfig, QueueStats, QueueUnavailableError
+from worker.queue.base import (
+    IdempotencyConflictError,
+    JobQueue,
+    QueueConfig,
+    QueueStats,
+    QueueUnavailableError,
+)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (

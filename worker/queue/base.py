@@ -1,4 +1,4 @@
-"""The job queue interface that the API and the worker share, and the factory that picks a backend.
+"""The job queue interface that the API and the worker share: :class:`JobQueue`, its policy and errors.
 
 Semantics both backends implement (tests/worker/test_queue.py runs the same suite over both):
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 import abc
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 from worker.jobs import Job, JobSpec, Lease, SimulationInput
 
@@ -153,39 +152,3 @@ class JobQueue(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None:
         """Release connections."""
-
-
-def open_queue(
-    url: str | None,
-    data_dir: str | Path,
-    config: QueueConfig | None = None,
-    redis_prefix: str | None = None,
-) -> JobQueue:
-    """The backend named by ``url``: ``redis://`` / ``rediss://`` / ``unix://`` for Redis Streams
-    (keys under ``redis_prefix``), ``sqlite:///path/to/jobs.db`` for a given file, and None or ``""``
-    for SQLite in ``data_dir``."""
-    config = config or QueueConfig()
-    if url and url.startswith(("redis://", "rediss://", "unix://")):
-        from worker.redis_queue import DEFAULT_PREFIX, RedisJobQueue
-
-        return RedisJobQueue(url, config, prefix=redis_prefix or DEFAULT_PREFIX)
-    if not url:
-        from worker.sqlite_queue import SQLiteJobQueue
-
-        return SQLiteJobQueue(Path(data_dir) / "jobs.db", Path(data_dir) / "videos", config)
-    if url.startswith("sqlite:///"):
-        from worker.sqlite_queue import SQLiteJobQueue
-
-        path = Path(url.removeprefix("sqlite:///"))
-        return SQLiteJobQueue(path, path.parent / "videos", config)
-    raise ValueError(f"unsupported queue URL {url!r}; use redis://host:6379/0 or sqlite:///path/jobs.db")
-
-
-def open_queue_from_settings(settings: object) -> JobQueue:
-    """The queue a ``service.settings.Settings`` names (``queue_url``, ``data_dir``, ``simulation_*``)."""
-    config = QueueConfig(
-        lease_s=settings.simulation_lease_s,
-        max_attempts=settings.simulation_max_attempts,
-        retention_s=settings.simulation_retention_s,
-    )
-    return open_queue(settings.queue_url, settings.data_dir, config, settings.queue_key_prefix)

@@ -15,8 +15,9 @@ An entry stays in its stream's pending list (PEL) until the job is terminal (the
 ``XAUTOCLAIM`` with ``min-idle-time = lease`` reclaims only jobs of workers that stopped
 heartbeating. Released and retried jobs stay pending with their idle time pushed past the lease, so
 the next ``claim`` reclaims them first. Every state change is one Lua script that checks the lease
-token (fencing). The scripts build key names from the prefix, so this targets one Redis server (or
-a primary with replicas), not Redis Cluster.
+token (fencing); the scripts are the ``lua/*.lua`` files beside this module (each runs after
+``lua/prelude.lua``, its shared helpers), read once at import. The scripts build key names from the
+prefix, so this targets one Redis server (or a primary with replicas), not Redis Cluster.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Sequence
+from importlib import resources
 from typing import Any, TypeVar
 
 import redis
@@ -40,201 +42,28 @@ from worker.jobs import (
     new_job_id,
     new_lease_token,
 )
-from worker.queue import IdempotencyConflictError, JobQueue, QueueConfig, QueueStats, QueueUnavailableError
+from worker.queue.base import (
+    IdempotencyConflictError,
+    JobQueue,
+    QueueConfig,
+    QueueStats,
+    QueueUnavailableError,
+)
 
 GROUP = "workers"
 DEFAULT_PREFIX = "worlddrive:sim:"
 
-# Shared Lua helpers. ARGV[1] is always the key prefix.
-_LUA_PRELUDE = """
-local P = ARGV[1]
-local function transition(key, id, new_status)
-  local f = redis.call('HMGET', key, 'status', 'preset', 'seq')
-  local old, preset, seq = f[1], f[2], f[3]
-  if old == 'queued' then redis.call('ZREM', P .. 'queued:' .. preset, id) end
-  if old == 'running' then redis.call('ZREM', P .. 'running:' .. preset, id) end
-  if new_status == 'queued' then redis.call('ZADD', P .. 'queued:' .. preset, seq, id) end
-  if new_status == 'running' then redis.call('ZADD', P .. 'running:' .. preset, seq, id) end
-  redis.call('HSET', key, 'status', new_status)
-end
-local function finish(key, id, new_status, now, expires_at, record_ttl_s, code, message)
-  transition(key, id, new_status)
-  redis.call('HSET', key, 'finished_at', now, 'expires_at', expires_at)
-  if code ~= '' then redis.call('HSET', key, 'error_code', code, 'error_message', message) end
-  redis.call('HDEL', key, 'payload', 'lease_token')
-  local s = redis.call('HMGET', key, 'stream', 'entry_id')
-  redis.call('XACK', s[1], 'workers', s[2])
-  redis.call('XDEL', s[1], s[2])
-  redis.call('EXPIRE', key, record_ttl_s)
-end
-local function holds(key, token)
-  local f = redis.call('HMGET', key, 'status', 'lease_token')
-  return f[1] == 'running' and f[2] == token
-end
-"""
+_LUA_DIR = resources.files("worker.queue").joinpath("lua")
+_PRELUDE = _LUA_DIR.joinpath("prelude.lua").read_text()
 
-# KEYS: job, idem ('' when none). ARGV: P, id, fingerprint, idem_ttl_ms, stream, then field/value pairs.
-_SUBMIT = (
-    _LUA_PRELUDE
-    + """
-if KEYS[2] ~= '' then
-  local existing = redis.call('GET', KEYS[2])
-  if existing then
-    local fingerprint = redis.call('HGET', P .. 'job:' .. existing, 'fingerprint')
-    if fingerprint then
-      if fingerprint ~= ARGV[3] then return {'conflict', existing} end
-      return {'existing', existing}
-    end
-  end
-end
-local id, stream = ARGV[2], ARGV[5]
-local seq = redis.call('INCR', P .. 'seq')
-redis.call('HSET', KEYS[1], unpack(ARGV, 6))
-local preset = redis.call('HGET', KEYS[1], 'preset')
-if redis.call('SADD', P .. 'streams:' .. preset, stream) == 1 or redis.call('EXISTS', stream) == 0 then
-  pcall(redis.call, 'XGROUP', 'CREATE', stream, 'workers', '0', 'MKSTREAM')
-end
-local entry = redis.call('XADD', stream, '*', 'job', id)
-redis.call('HSET', KEYS[1], 'seq', seq, 'entry_id', entry, 'stream', stream)
-redis.call('ZADD', P .. 'queued:' .. preset, seq, id)
-redis.call('ZADD', P .. 'jobs', seq, id)
-if KEYS[2] ~= '' then redis.call('SET', KEYS[2], id, 'PX', ARGV[4]) end
-return {'created', id}
-"""
-)
 
-# KEYS: job. ARGV: P, id, token, worker, now, lease_expires_at, max_attempts, stream, entry_id,
-# expires_at, record_ttl_s.
-_CLAIM = (
-    _LUA_PRELUDE
-    + """
-local key, id = KEYS[1], ARGV[2]
-local f = redis.call('HMGET', key, 'status', 'attempts', 'error_message')
-if f[1] ~= 'queued' and f[1] ~= 'running' then
-  redis.call('XACK', ARGV[8], 'workers', ARGV[9])
-  redis.call('XDEL', ARGV[8], ARGV[9])
-  return {'skip'}
-end
-local attempts = tonumber(f[2])
-if attempts >= tonumber(ARGV[7]) then
-  local last = ''
-  if f[3] then last = ' (last error: ' .. f[3] .. ')' end
-  finish(key, id, 'failed', ARGV[5], ARGV[10], ARGV[11], 'attempts_exhausted',
-    'gave up after ' .. attempts ..
-    ' attempts: its worker stopped or failed before finishing each time' .. last)
-  return {'exhausted'}
-end
-if f[1] == 'running' then redis.call('HINCRBY', key, 'reclaims', 1) end
-transition(key, id, 'running')
-redis.call('HINCRBY', key, 'attempts', 1)
-redis.call('HSET', key, 'lease_token', ARGV[3], 'worker_id', ARGV[4], 'lease_expires_at', ARGV[6],
-  'progress_step', 0)
-redis.call('HSETNX', key, 'started_at', ARGV[5])
-local s = redis.call('HMGET', key, 'preset', 'height', 'width', 'steps', 'seed', 'fps', 'attempts',
-  'request_id')
-return {'claimed', s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8]}
-"""
-)
+def _script(name: str) -> str:
+    """``lua/<name>.lua`` after the shared prelude (each file's header says its KEYS and ARGV)."""
+    return _PRELUDE + _LUA_DIR.joinpath(f"{name}.lua").read_text()
 
-# KEYS: job. ARGV: P, token, lease_expires_at, step ('' for a plain heartbeat), total.
-# Returns 0 (lease lost), 1 (held), 2 (held, cancellation requested).
-_RENEW = (
-    _LUA_PRELUDE
-    + """
-local key = KEYS[1]
-if not holds(key, ARGV[2]) then return 0 end
-local s = redis.call('HMGET', key, 'stream', 'entry_id', 'worker_id', 'cancel_requested')
-redis.call('XCLAIM', s[1], 'workers', s[3], 0, s[2], 'JUSTID')
-redis.call('HSET', key, 'lease_expires_at', ARGV[3])
-if ARGV[4] ~= '' then redis.call('HSET', key, 'progress_step', ARGV[4], 'progress_total', ARGV[5]) end
-if s[4] == '1' then return 2 end
-return 1
-"""
-)
 
-# KEYS: job, video. ARGV: P, id, token, now, expires_at, record_ttl_s, retention_ms, video.
-_COMPLETE = (
-    _LUA_PRELUDE
-    + """
-local key = KEYS[1]
-if not holds(key, ARGV[3]) then return 0 end
-redis.call('SET', KEYS[2], ARGV[8], 'PX', ARGV[7])
-local total = redis.call('HGET', key, 'progress_total')
-redis.call('HSET', key, 'video_bytes', string.len(ARGV[8]), 'progress_step', total)
-redis.call('HDEL', key, 'error_code', 'error_message')
-finish(key, ARGV[2], 'succeeded', ARGV[4], ARGV[5], ARGV[6], '', '')
-redis.call('ZADD', P .. 'expiring', ARGV[5], ARGV[2])
-return 1
-"""
-)
-
-# KEYS: job. ARGV: P, id, token, now, expires_at, record_ttl_s, status, code, message, max_attempts,
-# retry ('1' or '0'), idle_ms. A retried job goes back to 'queued' and stays pending, made idle.
-_FINISH = (
-    _LUA_PRELUDE
-    + """
-local key, id = KEYS[1], ARGV[2]
-if not holds(key, ARGV[3]) then return 0 end
-local attempts = tonumber(redis.call('HGET', key, 'attempts'))
-if ARGV[11] == '1' and attempts < tonumber(ARGV[10]) then
-  transition(key, id, 'queued')
-  redis.call('HSET', key, 'error_message', ARGV[9], 'progress_step', 0)
-  redis.call('HDEL', key, 'lease_token')
-  local s = redis.call('HMGET', key, 'stream', 'entry_id', 'worker_id')
-  redis.call('XCLAIM', s[1], 'workers', s[3], 0, s[2], 'IDLE', ARGV[12], 'JUSTID')
-  return 1
-end
-finish(key, id, ARGV[7], ARGV[4], ARGV[5], ARGV[6], ARGV[8], ARGV[9])
-return 1
-"""
-)
-
-# KEYS: job. ARGV: P, id, token, idle_ms. Back to the queue without counting the attempt.
-_RELEASE = (
-    _LUA_PRELUDE
-    + """
-local key, id = KEYS[1], ARGV[2]
-if not holds(key, ARGV[3]) then return 0 end
-transition(key, id, 'queued')
-local attempts = tonumber(redis.call('HGET', key, 'attempts'))
-if attempts > 0 then redis.call('HSET', key, 'attempts', attempts - 1) end
-redis.call('HSET', key, 'progress_step', 0)
-redis.call('HDEL', key, 'lease_token')
-local s = redis.call('HMGET', key, 'stream', 'entry_id', 'worker_id')
-redis.call('XCLAIM', s[1], 'workers', s[3], 0, s[2], 'IDLE', ARGV[4], 'JUSTID')
-return 1
-"""
-)
-
-# KEYS: job. ARGV: P, id, now, expires_at, record_ttl_s.
-_CANCEL = (
-    _LUA_PRELUDE
-    + """
-local key, id = KEYS[1], ARGV[2]
-local status = redis.call('HGET', key, 'status')
-if status == 'queued' then
-  finish(key, id, 'canceled', ARGV[3], ARGV[4], ARGV[5], 'canceled', 'canceled before it started')
-elseif status == 'running' then
-  redis.call('HSET', key, 'cancel_requested', 1)
-end
-return status
-"""
-)
-
-# ARGV: P, now. Succeeded jobs past expires_at become 'expired' (their video key has timed out).
-_EXPIRE = (
-    _LUA_PRELUDE
-    + """
-local ids = redis.call('ZRANGEBYSCORE', P .. 'expiring', '-inf', ARGV[2])
-for _, id in ipairs(ids) do
-  local key = P .. 'job:' .. id
-  if redis.call('HGET', key, 'status') == 'succeeded' then redis.call('HSET', key, 'status', 'expired') end
-  redis.call('DEL', P .. 'video:' .. id)
-  redis.call('ZREM', P .. 'expiring', id)
-end
-return #ids
-"""
-)
+SCRIPT_NAMES = ("submit", "claim", "renew", "complete", "finish", "release", "cancel", "expire")
+SCRIPTS: dict[str, str] = {name: _script(name) for name in SCRIPT_NAMES}
 
 T = TypeVar("T")
 
@@ -270,10 +99,10 @@ class RedisJobQueue(JobQueue):
             url, socket_timeout=5.0, socket_connect_timeout=2.0, health_check_interval=30
         )
         register = self.redis.register_script
-        self._submit, self._claim, self._renew = register(_SUBMIT), register(_CLAIM), register(_RENEW)
-        self._complete, self._finish = register(_COMPLETE), register(_FINISH)
-        self._release = register(_RELEASE)
-        self._cancel, self._expire = register(_CANCEL), register(_EXPIRE)
+        self._submit, self._claim = register(SCRIPTS["submit"]), register(SCRIPTS["claim"])
+        self._renew, self._complete = register(SCRIPTS["renew"]), register(SCRIPTS["complete"])
+        self._finish, self._release = register(SCRIPTS["finish"]), register(SCRIPTS["release"])
+        self._cancel, self._expire = register(SCRIPTS["cancel"]), register(SCRIPTS["expire"])
 
     # --- keys and records -----------------------------------------------------------------------
 
