@@ -78,7 +78,7 @@ class PlanOutput:
     planner_scores: torch.Tensor  # (B, k) log-sum score S
     sub_scores: dict[str, torch.Tensor]  # imitation (softmax prob), nc, dac, ttc, comfort, ep (sigmoid)
     rewards: torch.Tensor  # (B, k) Future-aware Rewarder reward
-    selected: torch.Tensor  # (B,) long: argmax of rewards
+    selected: torch.Tensor  # (B,) long: argmax of each row's rewards (of its first k, see plan)
     timing_ms: dict[str, float] = field(default_factory=dict)  # encoders, planner, rewarder, total
 
     @property
@@ -338,12 +338,17 @@ class WorldDrive(nn.Module):
             return self.adapter(latents).float()
 
     @torch.inference_mode()
-    def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int = 5) -> PlanOutput:
+    def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int | Sequence[int] = 5) -> PlanOutput:
         """frames (B, 4, 3, H, W) in [-1, 1] at ``planner_image_size``, ego_status (B, 8) -> PlanOutput.
 
         Stages (timed): encoders = VAE encode of the zero-padded history + adapter; planner = decoder
         over the 256 anchors + top-k by S; rewarder = candidate tokens e_k + rewarder over the k
         candidates. Rows are independent (eval mode).
+
+        ``k``: one count for every row, or one per row (a batch of requests that ask different k).
+        Every row then gets ``max(k)`` candidates in planner-score order, and row b's ``selected`` is
+        the argmax of its own first ``k[b]`` rewards: the rewarder scores each candidate on its own,
+        so row b's first ``k[b]`` candidates and its selection equal a run with ``k = k[b]``.
         """
         frames = self._check_frames(frames, self.planner_image_size)
         ego_status = torch.as_tensor(ego_status)
@@ -354,12 +359,7 @@ class WorldDrive(nn.Module):
             )
         if not torch.isfinite(ego_status).all():
             raise InvalidInputError("ego_status", "values must be finite")
-        try:
-            k = operator.index(k)
-        except TypeError:
-            raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}") from None
-        if not 1 <= k <= min(MAX_TOP_K, self.config.num_anchors):
-            raise InvalidInputError("k", f"must be an integer within 1..{MAX_TOP_K}, got {k!r}")
+        row_k = self._check_k(k, frames.shape[0])
         ego_status = ego_status.to(self.device, torch.float32)
         graphs = self.plan_graphs
         traced = graphs is not None and graphs.covers(frames.shape[0])
@@ -368,11 +368,14 @@ class WorldDrive(nn.Module):
         self._sync()
         encoded = time.perf_counter()
         planner_out = graphs.plan(adapted, ego_status) if traced else self.run_planner(adapted, ego_status)
-        top = select_top_k(planner_out, self.anchors, k)
+        top = select_top_k(planner_out, self.anchors, max(row_k))
         self._sync()
         planned = time.perf_counter()
         rewards = self.reward_candidates(planner_out, top.anchors, top.offsets)
-        selected = rewards.argmax(dim=1)
+        beyond_k = torch.arange(rewards.shape[1], device=rewards.device) >= torch.tensor(
+            row_k, device=rewards.device
+        ).unsqueeze(1)
+        selected = rewards.masked_fill(beyond_k, -torch.inf).argmax(dim=1)
         self._sync()
         done = time.perf_counter()
         timing = {
@@ -389,6 +392,20 @@ class WorldDrive(nn.Module):
             selected=selected.cpu(),
             timing_ms=timing,
         )
+
+    def _check_k(self, k: int | Sequence[int], batch: int) -> list[int]:
+        """``k`` as one count per row, each within 1..MAX_TOP_K (and the vocabulary's size)."""
+        counts = list(k) if isinstance(k, Sequence) else [k] * batch
+        if len(counts) != batch:
+            raise InvalidInputError("k", f"expected one k or {batch} (one per row), got {len(counts)}")
+        reason = f"must be an integer within 1..{MAX_TOP_K}, got {k!r}"
+        try:
+            checked = [operator.index(count) for count in counts]
+        except TypeError:
+            raise InvalidInputError("k", reason) from None
+        if not all(1 <= count <= min(MAX_TOP_K, self.config.num_anchors) for count in checked):
+            raise InvalidInputError("k", reason)
+        return checked
 
     def reward_candidates(
         self, planner_out: PlannerOutput, anchors: torch.Tensor, offsets: torch.Tensor

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from service_testkit import EGO, form, frame_files, image_bytes
 
-from model.types import NUM_POSES
+from model.types import NUM_POSES, InvalidInputError
 from service.planner import PlanInput
 from service.schemas import SUB_SCORE_NAMES, PlanResponse
 
@@ -120,6 +120,29 @@ def test_mixed_k_batch_equals_separate_runs(client):
         np.testing.assert_allclose(batched.trajectories, alone.trajectories, atol=1e-3)
         np.testing.assert_allclose(batched.rewards, alone.rewards, atol=1e-3)
         assert batched.selected == alone.selected
+
+
+def test_the_models_per_row_k_selects_within_each_rows_own_candidates(model):
+    """WorldDrive.plan with one k per row: each row's candidates and selection equal a run with its k."""
+    import torch
+
+    height, width = model.planner_image_size
+    generator = torch.Generator().manual_seed(0)
+    frames = torch.rand(3, 4, 3, height, width, generator=generator) * 2 - 1
+    ego = torch.zeros(3, 8)
+    ego[:, 1], ego[:, 4] = 1.0, torch.tensor([2.0, 9.0, 16.0])
+    ks = [1, 16, 3]
+    together = model.plan(frames, ego, ks)
+    assert together.trajectories.shape[:2] == (3, 16)
+    for row, k in enumerate(ks):
+        alone = model.plan(frames[row : row + 1], ego[row : row + 1], k)
+        torch.testing.assert_close(together.trajectories[row, :k], alone.trajectories[0], atol=1e-4, rtol=0)
+        torch.testing.assert_close(together.rewards[row, :k], alone.rewards[0], atol=1e-4, rtol=0)
+        assert int(together.selected[row]) == int(alone.selected[0]) < k
+    with pytest.raises(InvalidInputError, match="one per row"):
+        model.plan(frames, ego, [1, 2])
+    with pytest.raises(InvalidInputError, match="within 1..16"):
+        model.plan(frames, ego, [1, 17, 3])
 
 
 # ------------------------------------------------------------------------------------ bad input
