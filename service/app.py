@@ -1,64 +1,65 @@
-"""The FastAPI application factory.
+"""The FastAPI application: ``create_app(settings)`` builds one service process.
 
-HOW TO PLUG IN A PART (e.g. the simulation jobs): in ``create_app`` below, at the marked place,
+What it assembles:
 
-    from service.simulate import SimulationJobs, router as simulate_router   # your module
-    components.add(SimulationJobs(settings, registry, planner))               # a lifespan component
-    app.include_router(simulate_router)
-
-A component (see ``service.lifecycle.Component``) has ``name``, ``async start()``, ``async stop()``
-and ``readiness() -> (ready, reason)``: the lifespan starts components in order (the planner first,
-so ``planner.engine.model`` is loaded when yours starts), ``/readyz`` reports every one, shutdown
-stops them in reverse order. What you reuse:
-
-* settings: ``service.settings.Settings`` (add your ``WORLDDRIVE_*`` fields there); ``app.state.settings``;
-* uploads: ``service.uploads`` (multipart ``frames`` files, base64 frames, decoding, 415/400/422);
-* errors: ``service.errors.ApiError`` / ``invalid_input`` / ``error_responses`` (the one JSON format);
-* auth: nothing to do, ``service.auth.ApiKeyMiddleware`` guards every route but /healthz and /readyz;
-* metrics: register on ``registry`` (``app.state.metrics_registry``); ``/metrics`` exports it.
+* two lifespan components (``service.lifecycle``), started in order before traffic and stopped in
+  reverse after it: :class:`service.plan.service.PlanService` (loads the model, warms up, runs the
+  ``/plan`` micro-batcher) and :class:`service.simulate.SimulationJobs` (the ``/simulate`` job queue
+  and its embedded worker); ``/readyz`` reports both;
+* one router per resource (``service.routes``): plan, simulate, health (probes, metrics, info) and
+  web (the browser page); handlers get the components through ``service.deps``;
+* the error handlers (``service.errors``: one JSON error format for every path), the body-size limit,
+  the optional API keys (``service.auth``; every route but the probes and the page's files) and the
+  request IDs (outermost, so every answer carries one);
+* the OpenAPI document, with the request-body models that the routes parse themselves (they read the
+  body only after admission control) and the bounds that depend on the settings.
 """
 
 from __future__ import annotations
 
 import gc
-import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
 
-from service import health, plan
+from model.worlddrive import WorldDrive
 from service.auth import PUBLIC_PATHS, ApiKeyMiddleware
 from service.errors import install_error_handlers
 from service.lifecycle import Components
 from service.limits import BodyLimitMiddleware
-from service.metrics import PlanMetrics, new_registry
-from service.planner import PlanService
+from service.metrics import new_registry
+from service.plan.metrics import PlanMetrics
+from service.plan.service import PlanService
 from service.request_ids import add_request_ids
-from service.schemas import PlanJsonRequest
+from service.routes import health, plan, simulate, web
+from service.schemas.errors import DESCRIPTIONS
+from service.schemas.simulate import document_max_steps
+from service.simulate import SimulationJobs
 from worlddrive.settings import Settings
-
-log = logging.getLogger(__name__)
 
 API_TITLE = "WorldDrive"
 API_VERSION = "0.1.0"
+COMPONENT_REF = "#/components/schemas/{model}"
 
 
-def create_app(settings: Settings | None = None, *, model: Any | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, model: WorldDrive | None = None) -> FastAPI:
     """Build the app. ``model``: an already loaded ``WorldDrive`` to serve instead of loading one."""
     settings = settings or Settings()
     registry = new_registry()
-    planner = PlanService(settings, PlanMetrics(registry), model=model)
-    components = Components([planner])
+    plan_service = PlanService(settings, PlanMetrics(registry), model=model)
+    simulation = SimulationJobs(settings, registry, plan_service)
+    components = Components([plan_service, simulation])  # the plan component loads the model first
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         await components.start()
-        # The model, the app and the warm-up leave ~440k objects that a full (generation 2) collection
-        # would walk on every trigger: 155 ms with the GIL held, stalling every request in flight.
-        # Frozen, they are skipped; what requests allocate later is still collected.
+        # A full (generation 2) collection walks every object, with the GIL held, stalling every
+        # request in flight; the model, the app and the warm-up leave hundreds of thousands. Frozen,
+        # they are skipped; what requests allocate later is still collected.
         gc.freeze()
         try:
             yield
@@ -74,46 +75,49 @@ def create_app(settings: Settings | None = None, *, model: Any | None = None) ->
     app.state.settings = settings
     app.state.components = components
     app.state.metrics_registry = registry
-    app.state.planner = planner
-    install_error_handlers(app)
-    app.include_router(health.router)
-    app.include_router(plan.router)
-
-    # --- other parts plug in here (see the module docstring) ---
-    from service.simulate import SimulationJobs
-    from service.simulate import router as simulate_router
-
-    simulation = SimulationJobs(settings, registry, planner)
-    components.add(simulation)
+    app.state.plan_service = plan_service
     app.state.simulation = simulation
-    app.include_router(simulate_router)
-
-    from service.web import PUBLIC_PATHS as WEB_PUBLIC_PATHS
-    from service.web import router as web_router
-
-    app.include_router(web_router)  # the browser page at / and its helpers under /web/
+    install_error_handlers(app)
+    for router in (health.router, plan.router, simulate.router, web.router):
+        app.include_router(router)
 
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.api_keys:  # unauthenticated requests are refused before anything else
         app.add_middleware(
-            ApiKeyMiddleware, keys=settings.api_keys, public_paths=PUBLIC_PATHS | WEB_PUBLIC_PATHS
+            ApiKeyMiddleware, keys=settings.api_keys, public_paths=PUBLIC_PATHS | web.PUBLIC_PATHS
         )
     add_request_ids(app)  # outermost of all: every answer, 401 and 413 included, has an X-Request-ID
-    app.openapi = lambda: _openapi(app, bool(settings.api_keys))  # type: ignore[method-assign]
+    app.openapi = lambda: _openapi(app, settings)  # type: ignore[method-assign]
     return app
 
 
-def _openapi(app: FastAPI, with_api_keys: bool) -> dict[str, Any]:
-    """The generated schema plus the models only referenced from hand-written request bodies."""
+def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+    """The generated schema, plus the request-body models the routes reference (they parse their
+    bodies themselves) and the bounds that are settings."""
     if app.openapi_schema is not None:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
     components = schema.setdefault("components", {}).setdefault("schemas", {})
-    extra = PlanJsonRequest.model_json_schema(ref_template="#/components/schemas/{model}")
-    components.update(extra.pop("$defs", {}))
-    components["PlanJsonRequest"] = extra
-    if with_api_keys:
+    models = [(model, "validation") for model in (*plan.REQUEST_MODELS, *simulate.REQUEST_MODELS)]
+    _, definitions = models_json_schema(models, ref_template=COMPONENT_REF)
+    components.update(definitions.get("$defs", {}))
+    document_max_steps(schema, settings.simulation_max_steps)
+    _document_validation_errors(schema)
+    if settings.api_keys:
         schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
         schema["security"] = [{"bearer": []}]
     app.openapi_schema = schema
     return schema
+
+
+def _document_validation_errors(schema: dict[str, Any]) -> None:
+    """FastAPI documents its own 422 body (``HTTPValidationError``) on every route with parameters;
+    this service answers every 422 in its one error format (``ErrorResponse``), so say that."""
+    error = {"application/json": {"schema": {"$ref": COMPONENT_REF.format(model="ErrorResponse")}}}
+    for operations in schema["paths"].values():
+        for operation in operations.values():
+            response = operation.get("responses", {}).get("422")
+            if response is not None and "HTTPValidationError" in str(response):
+                operation["responses"]["422"] = {"description": DESCRIPTIONS[422], "content": error}
+    for name in ("HTTPValidationError", "ValidationError"):
+        schema["components"]["schemas"].pop(name, None)

@@ -6,7 +6,8 @@ Every non-2xx answer has the body
 ``ego_status.velocity``, ``k``, the ``X-Deadline-Ms`` header ...) when there is one, ``reason`` is
 for people, ``request_id`` is the request's ``X-Request-ID`` (see :mod:`service.request_ids`).
 Raise :class:`ApiError` (or ``model.types.InvalidInputError``, which becomes a 422) from any route;
-anything unexpected becomes a stable 500 without internals, logged with its traceback.
+anything unexpected becomes a stable 500 without internals, logged with its traceback. The body's model is
+:class:`service.schemas.errors.ErrorResponse`.
 """
 
 from __future__ import annotations
@@ -17,26 +18,12 @@ from collections.abc import Mapping
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.types import InvalidInputError
 from service.request_ids import current_request_id
 
 log = logging.getLogger(__name__)
-
-
-class ErrorDetail(BaseModel):
-    code: str
-    field: str | None = None
-    reason: str
-    request_id: str | None = None
-
-
-class ErrorResponse(BaseModel):
-    """Body of every 4xx/5xx answer."""
-
-    error: ErrorDetail
 
 
 class ApiError(Exception):
@@ -72,25 +59,6 @@ def error_response(
 ) -> JSONResponse:
     body = {"error": {"code": code, "field": field, "reason": reason, "request_id": current_request_id()}}
     return JSONResponse(body, status_code=status_code, headers=dict(headers or {}))
-
-
-# Documented on routes: ``responses=error_responses(413, 422, 503)``.
-_DESCRIPTIONS = {
-    400: "malformed request",
-    401: "missing or wrong API key",
-    413: "request body over the configured limit",
-    415: "unsupported content type",
-    422: "invalid input; `field` names it",
-    503: "overloaded, draining or not ready; see Retry-After",
-}
-
-
-def error_responses(*status_codes: int) -> dict[int | str, dict[str, object]]:
-    """OpenAPI ``responses`` entries for the given error statuses."""
-    return {
-        code: {"model": ErrorResponse, "description": _DESCRIPTIONS.get(code, "error")}
-        for code in status_codes
-    }
 
 
 def _location(loc: tuple[object, ...]) -> str:

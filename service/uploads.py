@@ -1,14 +1,14 @@
-"""Camera-frame uploads: reading multipart ``frames`` files or base64 JSON strings, and decoding them.
+"""Uploaded camera frames, from bytes to pixels: base64, image decoding and resizing.
 
-Shared by ``/plan`` and ``/simulate``. Every failure raises :class:`service.errors.ApiError` naming the
-field (``frames``, ``frames[2]``, ...), so bad uploads become 4xx answers, never 5xx:
+Shared by ``/plan``, ``/simulate`` and the page's helpers (:mod:`service.requests` reads the bodies).
+Every failure raises :class:`service.errors.ApiError` naming the field (``frames``, ``frames[2]``,
+...), a 422, never a 5xx: a wrong number of frames, an empty file, a file that is neither JPEG nor PNG
+(checked by its signature, not its declared content type), an image that does not decode, one larger
+than ``max_pixels`` (decompression bombs).
 
-* a wrong number of frames, an empty file, a file that is neither JPEG nor PNG (checked by its
-  signature, not its declared content type), an image that does not decode, one larger than
-  ``max_pixels`` (decompression bombs) -> 422;
-* a body that is not valid multipart -> 400; a wrong ``Content-Type`` -> 415.
-
-Decoded frames are RGB ``uint8`` arrays of shape (H, W, 3); any size is accepted (the model resizes).
+Decoded frames are RGB ``uint8`` arrays of shape (H, W, 3) of any size; :func:`resize_frames` brings
+them to a model's resolution (bilinear, as ``WorldDrive.prepare_frames``), so a 1x1 frame is as
+valid as a full-HD one.
 """
 
 from __future__ import annotations
@@ -20,63 +20,15 @@ import warnings
 from collections.abc import Sequence
 from concurrent.futures import Executor
 
+import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
-from starlette.datastructures import FormData, UploadFile
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.requests import Request
 
 from model.types import NUM_HISTORY_FRAMES
 from service.errors import ApiError, invalid_input
 
 JPEG_SIGNATURE = b"\xff\xd8\xff"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-MULTIPART = "multipart/form-data"
-JSON = "application/json"
-
-# The OpenAPI schema of the multipart ``frames`` part, shared by /plan and /simulate.
-FRAMES_PART_SCHEMA: dict[str, object] = {
-    "type": "array",
-    "items": {"type": "string", "format": "binary"},
-    "minItems": NUM_HISTORY_FRAMES,
-    "maxItems": NUM_HISTORY_FRAMES,
-    "description": "four JPEG or PNG files, oldest first (t = -1.5, -1.0, -0.5, 0 s); "
-    "any size, resized to the model's resolution",
-}
-
-
-def media_type(request: Request) -> str:
-    """The request's media type, lower case, without parameters ('' when absent)."""
-    return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
-
-
-def require_media_type(request: Request, allowed: Sequence[str]) -> str:
-    """The request's media type if it is one of ``allowed``, else a 415 naming the header."""
-    kind = media_type(request)
-    if kind not in allowed:
-        shown = kind or "none"
-        raise ApiError(
-            415, "unsupported_media_type", f"got {shown}; send one of {list(allowed)}", "Content-Type"
-        )
-    return kind
-
-
-async def read_form(request: Request, max_files: int, max_fields: int = 16) -> FormData:
-    """Parse a multipart body (the caller has checked the media type); malformed bodies give 400."""
-    try:
-        return await request.form(max_files=max_files, max_fields=max_fields)
-    except StarletteHTTPException as error:
-        raise ApiError(400, "malformed_multipart", str(error.detail), "body") from error
-
-
-async def form_files(form: FormData, field: str) -> list[bytes]:
-    """The bytes of every file sent as ``field``; a text value there is a 422."""
-    blobs = []
-    for index, value in enumerate(form.getlist(field)):
-        if not isinstance(value, UploadFile):
-            raise invalid_input(f"{field}[{index}]", "must be a file part (filename=...), not a text field")
-        blobs.append(await value.read())
-    return blobs
 
 
 def decode_base64(text: object, field: str) -> bytes:
@@ -137,16 +89,16 @@ def decode_image(
 def decode_frames(
     blobs: Sequence[bytes],
     field: str,
-    expected: int,
     max_pixels: int,
     min_size: tuple[int, int] | None = None,
     helper: Executor | None = None,
+    expected: int = NUM_HISTORY_FRAMES,
 ) -> list[np.ndarray]:
     """Check the count, then decode every frame (``field[i]`` names the first bad one).
 
     With a ``helper`` executor the first half of the frames decode there while the caller decodes
-    the rest (Pillow releases the GIL while it decodes): on an otherwise idle core one request's
-    decode takes less time (about a fifth less in the 2-core machine's server, service/README.md).
+    the rest: Pillow releases the GIL while it decodes, so with an idle core one request's frames
+    decode in less wall time.
     """
     check_count(blobs, field, expected)
 
@@ -167,3 +119,9 @@ def decode_frames(
             future.result()
         raise
     return [future.result() for future in offloaded] + own
+
+
+def resize_frames(images: Sequence[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    """Decoded frames at ``size`` (H, W), stacked: (N, H, W, 3) uint8, bilinear (OpenCV)."""
+    height, width = size
+    return np.stack([cv2.resize(image, (width, height), interpolation=cv2.INTER_LINEAR) for image in images])

@@ -1,6 +1,6 @@
-"""``/simulate``: future-video simulation as durable jobs (router + lifespan component)."""
+"""``/simulate``'s lifespan component (:class:`SimulationJobs`: the job queue, its health and gauges, the
+embedded worker); the routes are ``service.routes.simulate``, the models ``service.schemas.simulate``."""
 
 from service.simulate.component import SimulationJobs
-from service.simulate.routes import router
 
-__all__ = ["SimulationJobs", "router"]
+__all__ = ["SimulationJobs"]

@@ -25,11 +25,13 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
+from model.presets import get_config
+from service.plan.service import PlanService
 from worker.queue import JobQueue, QueueStats, QueueUnavailableError, open_queue_from_settings
+from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -65,10 +67,12 @@ class SimulationJobs:
 
     name = "simulation"
 
-    def __init__(self, settings: Any, registry: CollectorRegistry, planner: Any | None = None) -> None:
+    def __init__(
+        self, settings: Settings, registry: CollectorRegistry, plan_service: PlanService | None = None
+    ) -> None:
         self.settings = settings
         self.metrics = SimulationMetrics(registry)
-        self.planner = planner
+        self.plan_service = plan_service  # its loaded model tells the jobs' shape
         self.queue: JobQueue | None = None
         self._queue_ok = False
         self._queue_reason = "not started"
@@ -80,19 +84,18 @@ class SimulationJobs:
     # --- what the routes need -------------------------------------------------------------------
 
     def job_shape(self) -> tuple[str, tuple[int, int], int]:
-        """(preset, world-model image size, default steps) of the model the workers run."""
-        engine = getattr(self.planner, "engine", None)
-        if engine is not None:
-            model = engine.model
-            return (
-                str(model.config.preset),
-                tuple(model.world_model_image_size),
-                model.default_simulation_steps,
-            )
-        from model.presets import get_config
+        """(preset, world-model image size, default steps) of the model the workers run: the served
+        model's, or the configured preset's before it is loaded."""
+        api = self.plan_service.api if self.plan_service is not None else None
+        config = api.model.config if api is not None else get_config(self.settings.preset)
+        height, width = config.world_model_image_size
+        return str(config.preset), (int(height), int(width)), int(config.default_simulation_steps)
 
-        config = get_config(self.settings.preset)
-        return config.preset, tuple(config.world_model_image_size), config.default_simulation_steps
+    def job_queue(self) -> JobQueue:
+        """The open queue; before the lifespan opened it, QueueUnavailableError (a 503)."""
+        if self.queue is None:
+            raise QueueUnavailableError("the job queue is not open yet")
+        return self.queue
 
     def queue_full(self) -> bool:
         """Whether the queue held ``simulation_max_queued`` jobs at the last check (at most 1 s ago)."""

@@ -1,5 +1,2 @@
-"""The browser page at ``/``: pick a benchmark scene or upload frames, see plans, watch simulated futures."""
-
-from service.web.routes import PUBLIC_PATHS, router
-
-__all__ = ["PUBLIC_PATHS", "router"]
+"""The browser page's parts: ``static/`` (the page), ``scenes`` (the benchmark scenes it offers) and
+``plots`` (its two pictures); the routes are ``service.routes.web``."""

@@ -10,15 +10,15 @@ import time
 import numpy as np
 import pytest
 
-from service.batcher import (
+from service.plan.batcher import (
     REJECT_DEADLINE,
     REJECT_EXPIRED,
     REJECT_NOT_ACCEPTING,
     REJECT_QUEUE_FULL,
-    BatchCostModel,
     MicroBatcher,
     Rejected,
 )
+from service.plan.cost import BatchCostModel
 
 
 class Recorder:
@@ -45,13 +45,11 @@ class Recorder:
 
 
 class Observer:
+    """The batcher's events; it counts no outcomes (a refusal reaches its caller as Rejected)."""
+
     def __init__(self) -> None:
-        self.rejected: list[str] = []
         self.cancelled = 0
         self.batch_sizes: list[int] = []
-
-    def on_rejected(self, code):
-        self.rejected.append(code)
 
     def on_cancelled(self):
         self.cancelled += 1
@@ -133,7 +131,7 @@ async def test_full_queue_is_rejected_at_once():
     finally:
         fn.release.set()
         batcher.stop()
-    assert len(results) == 3 and observer.rejected == [REJECT_QUEUE_FULL, REJECT_QUEUE_FULL]
+    assert len(results) == 3
 
 
 @pytest.mark.asyncio
@@ -334,7 +332,7 @@ async def test_batches_shrink_to_what_still_meets_the_deadlines():
         fn.release.set()
         batcher.stop()
     assert values == pytest.approx([fn.expected(p) for p in (2, 3, 4, 5)])
-    assert fn.batches == [[1], [2, 3], [4, 5]] and observer.rejected == []  # none shed, none too slow
+    assert fn.batches == [[1], [2, 3], [4, 5]]  # none shed (gather raised otherwise), none too slow
 
 
 class Concurrency:

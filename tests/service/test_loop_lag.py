@@ -32,11 +32,11 @@ def test_plan_deadlines_lose_the_loop_lag(model):
     # A loop lagging more than the whole budget: the request has already waited too long, so it is
     # refused at the entry check (even by an idle batcher), and the lag is exported.
     with make_client(model, warmup=False) as client:
-        planner = client.app.state.planner
+        plans = client.app.state.plan_service
         assert client.post("/plan", files=frame_files(), data=form(k=1)).status_code == 200
-        lagging = LoopLagMonitor(on_change=planner.metrics.loop_lag.set)
-        lagging._recent.append(2 * planner.settings.latency_budget_ms / 1000)  # not started: it stays
-        planner.loop_lag = lagging
+        lagging = LoopLagMonitor(on_change=plans.metrics.loop_lag.set)
+        lagging._recent.append(2 * plans.settings.latency_budget_ms / 1000)  # not started: it stays
+        plans.loop_lag = lagging
         refused = client.post("/plan", files=frame_files(), data=form(k=1))
         assert refused.status_code == 503 and refused.json()["error"]["code"] == "deadline_unmeetable"
         assert "plan_event_loop_lag_seconds" in client.get("/metrics").text

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from service_testkit import form, frame_files, make_client, settings_for_tests
 
 from service.app import create_app
-from service.batcher import Rejected
+from service.plan.batcher import Rejected
 
 
 def metric(text: str, name: str, labels: str = "") -> float:
@@ -28,7 +28,7 @@ def test_health_and_readiness_of_a_started_app(client):
     ready = client.get("/readyz")
     assert ready.status_code == 200
     body = ready.json()
-    assert body["ready"] is True and body["components"]["planner"] == {"ready": True, "reason": "ok"}
+    assert body["ready"] is True and body["components"]["plan"] == {"ready": True, "reason": "ok"}
 
 
 def test_not_ready_before_the_lifespan_ran(model):
@@ -36,7 +36,7 @@ def test_not_ready_before_the_lifespan_ran(model):
     unstarted = TestClient(app)  # no context manager: the lifespan (model load, warm-up) never ran
     assert unstarted.get("/healthz").status_code == 200
     ready = unstarted.get("/readyz")
-    assert ready.status_code == 503 and ready.json()["components"]["planner"]["reason"] == "model not loaded"
+    assert ready.status_code == 503 and ready.json()["components"]["plan"]["reason"] == "model not loaded"
     response = unstarted.post("/plan", files=frame_files(), data=form())
     assert response.status_code == 503 and response.headers["Retry-After"] == "1"
 
@@ -70,7 +70,7 @@ def test_openapi_documents_both_body_variants_and_docs_are_served(client):
     schema = client.get("/openapi.json").json()
     content = schema["paths"]["/plan"]["post"]["requestBody"]["content"]
     assert set(content) == {"multipart/form-data", "application/json"}
-    assert "PlanJsonRequest" in schema["components"]["schemas"]
+    assert "PlanRequest" in schema["components"]["schemas"]
     assert client.get("/docs").status_code == 200
     info = client.get("/info").json()
     assert info["model"]["image_size"] == [64, 128] and info["batching"]["max_batch_size"] == 2
@@ -92,11 +92,11 @@ def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
         response = served.post("/plan", files=frame_files(), data=form(k=3))
         assert response.status_code == 200, response.text
         assert len(response.json()["candidates"]) == 3
-        engine = served.app.state.planner.engine
-        batch = [engine.example_input(seed, k=4) for seed in (7, 8)]
-        traced = engine.run_batch(batch)
+        api = served.app.state.plan_service.api
+        batch = [api.example_input(seed, k=4) for seed in (7, 8)]
+        traced = api.run_batch(batch)
         graphs, model.plan_graphs = model.plan_graphs, None
-        eager = engine.run_batch(batch)
+        eager = api.run_batch(batch)
         model.plan_graphs = graphs
         for a, b in zip(traced, eager, strict=True):
             assert (a.rewards == b.rewards).all() and (a.trajectories == b.trajectories).all()
@@ -106,17 +106,17 @@ def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
 def test_admission_at_entry_counts_the_requests_still_being_prepared(client):
     # Idle, a request due in three batch-1 times is admitted; behind twenty requests whose bodies are
     # still being read or decoded (they queue first), it is refused before its own body is read.
-    planner = client.app.state.planner
-    due = 3 * planner.batcher.cost.estimate(1)
-    planner.check_admission(time.monotonic() + due)
+    plans = client.app.state.plan_service
+    due = 3 * plans.batcher.cost.estimate(1)
+    plans.check_admission(time.monotonic() + due)
     with contextlib.ExitStack() as preparing:
         for _ in range(20):
-            preparing.enter_context(planner.preparing(time.monotonic()))
+            preparing.enter_context(plans.preparing(time.monotonic()))
         with pytest.raises(Rejected) as rejected:
-            planner.check_admission(time.monotonic() + due)
+            plans.check_admission(time.monotonic() + due)
     assert rejected.value.code == "deadline_unmeetable"
-    planner.check_admission(time.monotonic() + due)  # they left: admitted again
-    assert planner.prepare_time.estimate() > 0  # the twenty preparations were timed
+    plans.check_admission(time.monotonic() + due)  # they left: admitted again
+    assert plans.prepare_time.estimate() > 0  # the twenty preparations were timed
 
 
 def test_overload_answers_503_at_once_and_serves_the_admitted(model):
@@ -144,12 +144,12 @@ def test_overload_answers_503_at_once_and_serves_the_admitted(model):
 
 def test_draining_drops_readiness_and_refuses_new_work(model):
     with make_client(model, warmup=False) as draining:
-        planner = draining.app.state.planner
+        plans = draining.app.state.plan_service
         assert draining.post("/plan", files=frame_files(), data=form()).status_code == 200
-        draining.portal.call(planner.stop)  # what the lifespan does on shutdown
+        draining.portal.call(plans.stop)  # what the lifespan does on shutdown
         ready = draining.get("/readyz")
         assert ready.status_code == 503
-        assert ready.json()["components"]["planner"]["reason"] == "batcher not running"
+        assert ready.json()["components"]["plan"]["reason"] == "batcher not running"
         refused = draining.post("/plan", files=frame_files(), data=form())
         assert refused.status_code == 503 and refused.json()["error"]["code"] == "not_accepting"
 
@@ -158,7 +158,7 @@ def test_shutdown_drains_queued_requests(model):
     results: list[int] = []
     # One worker, batch 1: requests run one at a time, so some are still queued when shutdown begins.
     with make_client(model, warmup=False, max_batch_size=1, plan_workers=1) as closing:
-        planner = closing.app.state.planner
+        plans = closing.app.state.plan_service
 
         def call(_: int) -> None:
             results.append(closing.post("/plan", files=frame_files(), data=form(k=1)).status_code)
@@ -168,10 +168,10 @@ def test_shutdown_drains_queued_requests(model):
             worker.start()
         deadline = time.monotonic() + 30
         # Wait until every request is queued, running (one at a time) or done, and some still wait.
-        while planner.batcher.queue_depth + len(results) < 5 and time.monotonic() < deadline:
+        while plans.batcher.queue_depth + len(results) < 5 and time.monotonic() < deadline:
             time.sleep(0.0005)
-        assert planner.batcher.queue_depth >= 1, "the requests finished before shutdown began"
-        closing.portal.call(planner.stop)  # the lifespan's shutdown step: refuse new work, finish the queue
+        assert plans.batcher.queue_depth >= 1, "the requests finished before shutdown began"
+        closing.portal.call(plans.stop)  # the lifespan's shutdown step: refuse new work, finish the queue
         for worker in workers:
             worker.join()
     assert results == [200] * 6

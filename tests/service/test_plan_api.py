@@ -12,8 +12,8 @@ import pytest
 from service_testkit import EGO, form, frame_files, image_bytes
 
 from model.types import NUM_POSES, InvalidInputError
-from service.planner import PlanInput
-from service.schemas import SUB_SCORE_NAMES, PlanResponse
+from service.plan.api import PlanInput
+from service.schemas.plan import SUB_SCORE_NAMES, PlanResponse
 
 
 def check_plan(body: dict, k: int) -> PlanResponse:
@@ -109,12 +109,12 @@ def test_concurrent_requests_with_different_k(client):
 
 
 def test_mixed_k_batch_equals_separate_runs(client):
-    engine = client.app.state.planner.engine
-    small = engine.example_input(1, k=2)
-    large = engine.example_input(2, k=7)
-    together = engine.run_batch([small, large])
-    alone_small = engine.run_batch([PlanInput(small.frames, small.ego_status, 2)])[0]
-    alone_large = engine.run_batch([large])[0]
+    api = client.app.state.plan_service.api
+    small = api.example_input(1, k=2)
+    large = api.example_input(2, k=7)
+    together = api.run_batch([small, large])
+    alone_small = api.run_batch([PlanInput(small.frames, small.ego_status, 2, small.current_frame)])[0]
+    alone_large = api.run_batch([large])[0]
     for batched, alone in ((together[0], alone_small), (together[1], alone_large)):
         assert batched.trajectories.shape == alone.trajectories.shape
         np.testing.assert_allclose(batched.trajectories, alone.trajectories, atol=1e-3)

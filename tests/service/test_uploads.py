@@ -23,8 +23,8 @@ def helper():
 
 def test_the_helper_gives_the_same_frames_in_order(helper):
     blobs = [image_bytes(i, (120 + 8 * i, 200)) for i in range(3)] + [image_bytes(9, (64, 128), "PNG")]
-    alone = decode_frames(blobs, "frames", 4, MAX_PIXELS, (64, 128))
-    helped = decode_frames(blobs, "frames", 4, MAX_PIXELS, (64, 128), helper)
+    alone = decode_frames(blobs, "frames", MAX_PIXELS, (64, 128))
+    helped = decode_frames(blobs, "frames", MAX_PIXELS, (64, 128), helper)
     assert [image.shape for image in helped] == [image.shape for image in alone]
     for a, b in zip(alone, helped, strict=True):
         np.testing.assert_array_equal(a, b)
@@ -39,7 +39,7 @@ def test_the_first_bad_frame_is_named_with_or_without_the_helper(helper, bad, na
         blobs[index] = b"\xff\xd8\xff not really a jpeg"
     for pool in (None, helper):
         with pytest.raises(ApiError) as caught:
-            decode_frames(blobs, "frames", 4, MAX_PIXELS, None, pool)
+            decode_frames(blobs, "frames", MAX_PIXELS, None, pool)
         assert caught.value.field == named
 
 
@@ -47,5 +47,5 @@ def test_a_helper_that_was_shut_down_decodes_on_the_caller():
     pool = ThreadPoolExecutor(max_workers=1)
     pool.shutdown()
     blobs = [image_bytes(i) for i in range(4)]
-    images = decode_frames(blobs, "frames", 4, MAX_PIXELS, None, pool)
+    images = decode_frames(blobs, "frames", MAX_PIXELS, None, pool)
     assert len(images) == 4 and all(image.shape == (90, 160, 3) for image in images)

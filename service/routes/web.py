@@ -19,16 +19,17 @@ import math
 from importlib import resources
 
 import numpy as np
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.responses import HTMLResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from model.data.sample import DrivingSample
 from model.evaluation.pictures import to_png
 from model.types import NUM_HISTORY_FRAMES, NUM_POSES, validate_trajectory
-from service.errors import ApiError, error_responses, invalid_input
-from service.schemas import MAX_K
+from service.deps import SettingsDep
+from service.errors import ApiError, invalid_input
+from service.schemas.errors import error_responses
+from service.schemas.web import RenderRequest, SceneDetail, SceneEgoStatus, ScenesResponse, SceneSummary
 from service.uploads import decode_base64, decode_image
 from service.web import plots
 from service.web.scenes import FRAME_HEIGHT, FRAME_WIDTH, load_scene, scene_ids, scene_index
@@ -58,30 +59,6 @@ def _asset_route(name: str, media_type: str) -> None:
 
 for _name, _media_type in STATIC_FILES.items():
     _asset_route(_name, _media_type)
-
-
-class SceneSummary(BaseModel):
-    id: str
-    index: int
-
-
-class ScenesResponse(BaseModel):
-    scenes: list[SceneSummary]
-
-
-class SceneEgoStatus(BaseModel):
-    velocity: list[float]
-    acceleration: list[float]
-    driving_command: str
-
-
-class SceneDetail(BaseModel):
-    id: str
-    kind: str = Field(description="road layout of the procedural scene")
-    ego_status: SceneEgoStatus
-    frames: list[str] = Field(description="URLs of the four history frames, oldest first")
-    frame_size: list[int] = Field(description="[height, width] of the frames")
-    expert_trajectory: list[list[float]]
 
 
 async def _scene(scene_id: str) -> DrivingSample:
@@ -134,23 +111,6 @@ async def get_scene_frame(scene_id: str, index: int) -> Response:
     return Response(png, media_type="image/png", headers={"Cache-Control": "max-age=3600"})
 
 
-class RenderRequest(BaseModel):
-    """Candidates of one ``/plan`` answer to draw."""
-
-    model_config = ConfigDict(extra="forbid")
-    scene: str | None = Field(
-        default=None, description="a scene id from GET /web/scenes; null: uploaded frames"
-    )
-    frame: str | None = Field(
-        default=None, description="camera view only, without a scene: the current frame, base64 JPEG or PNG"
-    )
-    candidates: list[list[list[float]]] = Field(
-        min_length=1, max_length=MAX_K, description=f"poses [x, y, heading] x {NUM_POSES} per candidate"
-    )
-    rewards: list[float] = Field(description="one reward per candidate")
-    selected: int = Field(default=0, ge=0, description="index of the selected candidate")
-
-
 def _poses(poses: list[list[float]], field: str) -> np.ndarray:
     try:
         array = np.asarray(poses, dtype=np.float64)
@@ -180,15 +140,15 @@ def _png(data: bytes) -> Response:
     response_class=Response,
     responses={200: PNG, **error_responses(404, 422)},
 )
-async def render_camera(request: Request, body: RenderRequest) -> Response:
+async def render_camera(body: RenderRequest, settings: SettingsDep) -> Response:
     candidates, rewards = _check_render(body)
     scene = await _scene(body.scene) if body.scene is not None else None
     frame = None
     if scene is None:
         if body.frame is None:
             raise invalid_input("frame", "send the current frame (base64) when no scene is given")
-        max_pixels = request.app.state.settings.max_image_pixels
-        frame = await run_in_threadpool(decode_image, decode_base64(body.frame, "frame"), "frame", max_pixels)
+        data = decode_base64(body.frame, "frame")
+        frame = await run_in_threadpool(decode_image, data, "frame", settings.max_image_pixels)
     png = await run_in_threadpool(plots.camera_png, candidates, rewards, body.selected, scene, frame)
     return _png(png)
 

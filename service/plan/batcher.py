@@ -1,6 +1,6 @@
-"""A dynamic micro-batcher: inference threads (one by default) fed by one bounded FIFO queue.
+"""A dynamic micro-batcher: ``workers`` inference threads fed by one bounded FIFO queue.
 
-Semantics (serving-reference section 6.1):
+Semantics (after Triton's dynamic batcher, with a queue delay bound and per-request deadlines):
 
 * ``submit`` is called on the event loop. Admission control happens there, at once: a full queue or a
   predicted finish past the request's deadline raises :class:`Rejected` (the route answers 503 with
@@ -18,9 +18,11 @@ Semantics (serving-reference section 6.1):
 * Batch execution time is learnt per batch size (:class:`BatchCostModel`), seeded by :meth:`calibrate`
   which doubles as the warm-up of every batch size.
 * ``workers`` > 1 runs that many inference threads on the same queue and the same ``run_batch``
-  (Triton's instance count): on a small CPU, two single-threaded workers finish twice the work of one
-  two-threaded worker at batch 1, and a request that arrives while one batch runs starts at once on
-  the other worker instead of waiting for it. Admission predicts the finish over all workers.
+  (Triton's instance count): small batches use one core each better than one batch uses several, and
+  a request that arrives while one batch runs starts at once on another worker instead of waiting
+  for it. Admission predicts the finish over all workers.
+* The batcher decides and reports; it counts no request outcomes. Every refusal reaches its caller
+  as :class:`Rejected`, and the caller (``service.plan.service``) records each request's outcome once.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar
+
+from service.plan.cost import BatchCostModel
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +65,6 @@ REJECT_NOT_ACCEPTING = "not_accepting"  # stopped or draining
 class BatchObserver(Protocol):
     """Receives the batcher's events (the Prometheus metrics implement it)."""
 
-    def on_rejected(self, code: str) -> None: ...
-
     def on_cancelled(self) -> None: ...
 
     def on_batch(
@@ -70,75 +72,6 @@ class BatchObserver(Protocol):
     ) -> None: ...
 
     def on_queue_depth(self, depth: int) -> None: ...
-
-
-class RecentTimes:
-    """A running quantile of the last ``window`` durations (the median while fewer than 10 are known,
-    so one spike among the warm-up's few runs cannot set it). Thread-safe."""
-
-    def __init__(self, window: int = 31, quantile: float = 0.5) -> None:
-        if not 0.0 <= quantile <= 1.0:
-            raise ValueError("quantile must be within [0, 1]")
-        self.quantile = quantile
-        self._samples: collections.deque[float] = collections.deque(maxlen=window)
-        self._estimate: float | None = None
-        self._lock = threading.Lock()
-
-    def observe(self, seconds: float) -> float:
-        """Record one duration; returns the new estimate."""
-        with self._lock:
-            self._samples.append(seconds)
-            ordered = sorted(self._samples)
-            quantile = self.quantile if len(ordered) >= 10 else 0.5
-            self._estimate = ordered[math.ceil(quantile * (len(ordered) - 1))]
-            return self._estimate
-
-    def estimate(self, default: float = 0.0) -> float:
-        """The current quantile, or ``default`` before any observation."""
-        with self._lock:
-            return default if self._estimate is None else self._estimate
-
-
-class BatchCostModel:
-    """Expected execution time of a batch of ``n``: a running quantile per size over the last
-    ``window`` runs (robust to the spikes of a shared CPU, yet on the safe side of its jitter; see
-    :class:`RecentTimes`), and a least-squares line through the sizes seen for the others."""
-
-    def __init__(self, window: int = 31, quantile: float = 0.9) -> None:
-        if not 0.0 <= quantile <= 1.0:
-            raise ValueError("quantile must be within [0, 1]")
-        self.window = window
-        self.quantile = quantile
-        self._samples: dict[int, RecentTimes] = {}
-        self._estimate: dict[int, float] = {}
-        self._lock = threading.Lock()
-
-    def observe(self, size: int, seconds: float) -> None:
-        with self._lock:
-            samples = self._samples.setdefault(size, RecentTimes(self.window, self.quantile))
-            self._estimate[size] = samples.observe(seconds)
-
-    def estimate(self, size: int) -> float:
-        """Seconds for a batch of ``size``; 0 before any observation (admission is then optimistic)."""
-        with self._lock:
-            if size in self._estimate:
-                return self._estimate[size]
-            points = sorted(self._estimate.items())
-        if not points:
-            return 0.0
-        if len(points) == 1:
-            ((known, seconds),) = points
-            return seconds * max(size, 1) / known if size > known else seconds
-        sizes = [float(n) for n, _ in points]
-        times = [t for _, t in points]
-        mean_n, mean_t = sum(sizes) / len(sizes), sum(times) / len(times)
-        var = sum((n - mean_n) ** 2 for n in sizes)
-        slope = sum((n - mean_n) * (t - mean_t) for n, t in zip(sizes, times, strict=True)) / var
-        return max(mean_t + slope * (size - mean_n), min(times))
-
-    def snapshot(self) -> dict[int, float]:
-        with self._lock:
-            return dict(sorted(self._estimate.items()))
 
 
 @dataclass(frozen=True)
@@ -179,7 +112,7 @@ def _deliver(future: asyncio.Future, value: object, error: BaseException | None)
 
 
 class MicroBatcher(Generic[PayloadT, ResultT]):
-    """Batches ``submit`` calls into ``run_batch`` calls on one dedicated thread."""
+    """Batches ``submit`` calls into ``run_batch`` calls on ``workers`` dedicated inference threads."""
 
     def __init__(
         self,
@@ -277,8 +210,6 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
         with self._cond:
             code, reason = self._refusal(time.monotonic(), deadline, lead_s, ahead)
         if code:
-            if self.observer:
-                self.observer.on_rejected(code)
             raise Rejected(code, reason)
 
     def _refusal(self, now: float, deadline: float, lead_s: float = 0.0, ahead: int = 0) -> tuple[str, str]:
@@ -321,8 +252,6 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
                 depth = len(self._queue)
                 self._cond.notify()
         if code:
-            if self.observer:
-                self.observer.on_rejected(code)
             raise Rejected(code, reason)
         if self.observer:
             self.observer.on_queue_depth(depth)
@@ -495,6 +424,4 @@ class MicroBatcher(Generic[PayloadT, ResultT]):
             return [result for item in items for result in self._run_isolated([item])]
 
     def _reject(self, item: _Pending[PayloadT, ResultT], code: str, reason: str) -> None:
-        if self.observer:
-            self.observer.on_rejected(code)
         _send(item, None, Rejected(code, reason))
