@@ -28,7 +28,7 @@ from pydantic.json_schema import models_json_schema
 
 from model.worlddrive import WorldDrive
 from service.auth import PUBLIC_PATHS, ApiKeyMiddleware
-from service.errors import install_error_handlers
+from service.errors import MethodTable, install_error_handlers
 from service.lifecycle import Components
 from service.limits import BodyLimitMiddleware
 from service.metrics import new_registry
@@ -77,9 +77,10 @@ def create_app(settings: Settings | None = None, *, model: WorldDrive | None = N
     app.state.metrics_registry = registry
     app.state.plan_service = plan_service
     app.state.simulation = simulation
-    install_error_handlers(app)
-    for router in (health.router, plan.router, simulate.router, web.router):
+    routers = (health.router, plan.router, simulate.router, web.router)
+    for router in routers:
         app.include_router(router)
+    install_error_handlers(app, MethodTable([*app.routes, *(r for router in routers for r in router.routes)]))
 
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.api_keys:  # unauthenticated requests are refused before anything else
@@ -104,10 +105,25 @@ def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
     document_max_steps(schema, settings.simulation_max_steps)
     _document_validation_errors(schema)
     if settings.api_keys:
-        schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
-        schema["security"] = [{"bearer": []}]
+        _document_api_keys(schema)
     app.openapi_schema = schema
     return schema
+
+
+def _document_api_keys(schema: dict[str, Any]) -> None:
+    """Every operation needs a bearer key (a 401 without one) but the probes, which need none."""
+    schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+    schema["security"] = [{"bearer": []}]
+    unauthorized = {
+        "description": DESCRIPTIONS[401],
+        "content": {"application/json": {"schema": {"$ref": COMPONENT_REF.format(model="ErrorResponse")}}},
+    }
+    for path, operations in schema["paths"].items():
+        for operation in operations.values():
+            if path in PUBLIC_PATHS:
+                operation["security"] = []
+            else:
+                operation.setdefault("responses", {}).setdefault("401", unauthorized)
 
 
 def _document_validation_errors(schema: dict[str, Any]) -> None:

@@ -24,10 +24,10 @@ from typing import Generic, TypeVar
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
 from model.types import NUM_HISTORY_FRAMES
-from service.errors import ApiError, invalid_input
+from service.errors import ApiError, client_closed, invalid_input
 from service.schemas.frames import FRAMES_FIELD
 from service.uploads import decode_base64
 
@@ -92,11 +92,22 @@ def validate_json(model: type[FieldsT], data: bytes | str, prefix: str = "") -> 
 
 
 async def read_form(request: Request) -> FormData:
-    """Parse a multipart body (the caller has checked the media type); malformed bodies give 400."""
+    """Parse a multipart body (the caller has checked the media type); malformed bodies give 400, a
+    client that leaves while it is read 499."""
     try:
         return await request.form(max_files=MAX_FORM_FILES, max_fields=MAX_FORM_FIELDS)
     except StarletteHTTPException as error:
         raise ApiError(400, "malformed_multipart", str(error.detail), "body") from error
+    except ClientDisconnect as error:
+        raise client_closed() from error
+
+
+async def read_body(request: Request) -> bytes:
+    """The whole body; a client that leaves while it is read is a 499."""
+    try:
+        return await request.body()
+    except ClientDisconnect as error:
+        raise client_closed() from error
 
 
 async def form_files(form: FormData, field: str) -> list[bytes]:
@@ -145,6 +156,6 @@ async def read_frames_upload(
         if FRAMES_FIELD not in form:
             raise invalid_input(FRAMES_FIELD, f"missing: send {NUM_HISTORY_FRAMES} files named 'frames'")
         return FramesUpload(await form_files(form, FRAMES_FIELD), parsed)
-    body = validate_json(json_body, await request.body())
+    body = validate_json(json_body, await read_body(request))
     frames = getattr(body, FRAMES_FIELD)
     return FramesUpload([decode_base64(text, f"{FRAMES_FIELD}[{i}]") for i, text in enumerate(frames)], body)

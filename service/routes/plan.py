@@ -15,10 +15,12 @@ from typing import Annotated, Literal, TypeVar
 
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import Response
+from pydantic import Field
+from pydantic.json_schema import SkipJsonSchema
 from starlette.concurrency import run_in_threadpool
 
 from service.deps import PlanServiceDep
-from service.errors import ApiError
+from service.errors import ApiError, client_closed
 from service.plan.api import PlanUpload
 from service.plan.batcher import Rejected
 from service.requests import JSON, MULTIPART, read_frames_upload, require_body
@@ -30,6 +32,7 @@ router = APIRouter(tags=["plan"])
 
 DEADLINE_HEADER = "X-Deadline-Ms"
 MAX_DEADLINE_MS = 60_000
+DeadlineMs = Annotated[float, Field(gt=0, le=MAX_DEADLINE_MS)]
 REQUEST_MODELS = (PlanRequest,)  # JSON request bodies; create_app adds them to the OpenAPI components
 _FORM, _ = form_schema(PlanFields, "#/components/schemas/{model}")
 _OPENAPI_BODY = {
@@ -63,7 +66,7 @@ async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
         done, _ = await asyncio.wait({task, watcher}, return_when=asyncio.FIRST_COMPLETED)
         if task not in done:
             task.cancel()
-            raise ApiError(499, "client_closed", "the client disconnected before its batch launched")
+            raise client_closed()
         return task.result()
     finally:
         watcher.cancel()
@@ -91,16 +94,11 @@ async def plan(
     request: Request,
     plans: PlanServiceDep,
     render: Annotated[
-        Literal["png"] | None, Query(description="png: draw the candidates on the frame")
+        Literal["png"] | SkipJsonSchema[None], Query(description="png: draw the candidates on the frame")
     ] = None,
     deadline_ms: Annotated[
-        float | None,
-        Header(
-            alias=DEADLINE_HEADER,
-            gt=0,
-            le=MAX_DEADLINE_MS,
-            description="a deadline shorter than the service's budget, in ms",
-        ),
+        DeadlineMs | SkipJsonSchema[None],
+        Header(alias=DEADLINE_HEADER, description="a deadline shorter than the service's budget, in ms"),
     ] = None,
 ) -> Response:
     arrival = time.monotonic()

@@ -16,6 +16,8 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import Field
+from pydantic.json_schema import SkipJsonSchema
 from starlette.concurrency import run_in_threadpool
 
 from service.deps import SettingsDep, SimulationJobsDep
@@ -41,6 +43,9 @@ from worker.queue import IdempotencyConflictError, QueueUnavailableError
 
 router = APIRouter(tags=["simulate"])
 
+# A job's sequence number (next_cursor), within SQLite's INTEGER; empty, like absent, is the first page.
+Cursor = Annotated[str, Field(pattern=r"^[0-9]{0,18}$")]
+IdempotencyKey = Annotated[str, Field(min_length=1, max_length=MAX_IDEMPOTENCY_KEY)]
 REQUEST_MODELS = (SimulateRequest,)  # JSON request bodies; create_app adds them to the OpenAPI components
 _FORM, _ = form_schema(SimulateFields, "#/components/schemas/{model}")
 
@@ -108,8 +113,8 @@ async def create_simulation(
     jobs: SimulationJobsDep,
     settings: SettingsDep,
     idempotency_key: Annotated[
-        str | None,
-        Header(alias="Idempotency-Key", min_length=1, max_length=MAX_IDEMPOTENCY_KEY),
+        IdempotencyKey | SkipJsonSchema[None],
+        Header(alias="Idempotency-Key", description="a retry with the same key returns the same job"),
     ] = None,
 ) -> JSONResponse:
     kind = require_body(request)
@@ -167,13 +172,12 @@ async def list_simulations(
     jobs: SimulationJobsDep,
     limit: Annotated[int, Query(ge=1, le=100, description="jobs per page")] = 20,
     cursor: Annotated[
-        str | None, Query(max_length=20, description="next_cursor of the previous page")
+        Cursor | SkipJsonSchema[None],
+        Query(description="next_cursor of the previous page; absent or empty: the newest jobs"),
     ] = None,
 ) -> SimulationJobsPublic:
-    if cursor is not None and not cursor.isdigit():
-        raise invalid_input("cursor", "not a cursor returned by this endpoint")
     try:
-        found, next_cursor = await run_in_threadpool(jobs.job_queue().list_jobs, limit, cursor)
+        found, next_cursor = await run_in_threadpool(jobs.job_queue().list_jobs, limit, cursor or None)
     except QueueUnavailableError as error:
         raise _unavailable(error) from error
     return SimulationJobsPublic(data=[job_public(job) for job in found], next_cursor=next_cursor)

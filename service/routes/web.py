@@ -138,7 +138,7 @@ def _png(data: bytes) -> Response:
     "/web/render/camera.png",
     summary="The current camera frame with the candidates drawn, coloured by reward",
     response_class=Response,
-    responses={200: PNG, **error_responses(404, 422)},
+    responses={200: PNG, **error_responses(400, 404, 422)},
 )
 async def render_camera(body: RenderRequest, settings: SettingsDep) -> Response:
     candidates, rewards = _check_render(body)
@@ -157,7 +157,7 @@ async def render_camera(body: RenderRequest, settings: SettingsDep) -> Response:
     "/web/render/bev.png",
     summary="A bird's-eye-view plot of the candidates with their rewards (road and agents for a scene)",
     response_class=Response,
-    responses={200: PNG, **error_responses(404, 422)},
+    responses={200: PNG, **error_responses(400, 404, 422)},
 )
 async def render_bev(body: RenderRequest) -> Response:
     candidates, rewards = _check_render(body)

@@ -22,6 +22,7 @@ from model.types import (
 )
 from model.worlddrive import MAX_TOP_K
 from service.schemas.frames import Base64Frames
+from service.schemas.types import INTEGRAL
 
 MAX_K = MAX_TOP_K  # the largest k a request may ask: the model's own limit, defined there once
 SUB_SCORE_NAMES = ("imitation", "nc", "dac", "ttc", "comfort", "ep")
@@ -73,7 +74,7 @@ class PlanFields(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     ego_status: EgoStatusIn
-    k: Annotated[int, Field(ge=1, le=MAX_K)] | None = Field(
+    k: Annotated[int, Field(ge=1, le=MAX_K), INTEGRAL] | None = Field(
         default=None,
         description=f"candidates to return, 1..{MAX_K}; absent or null: the service's default "
         "(WORLDDRIVE_DEFAULT_K)",

@@ -24,6 +24,7 @@ from model.types import (
     validate_trajectory,
 )
 from service.schemas.frames import Base64Frames
+from service.schemas.types import INTEGRAL
 from worker.jobs import Job, JobStatus
 
 MAX_SEED = 2**31 - 1
@@ -59,10 +60,10 @@ class SimulateFields(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     trajectory: TrajectoryIn
-    steps: Annotated[int, Field(ge=1)] | None = Field(
+    steps: Annotated[int, Field(ge=1), INTEGRAL] | None = Field(
         default=None, description="denoising steps; absent or null: the model's default"
     )
-    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = Field(
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED), INTEGRAL] | None = Field(
         default=None, description="noise seed; absent or null: random"
     )
     fps: Annotated[float, Field(gt=0, le=MAX_FPS)] | None = Field(

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.schemas.frames import Base64Frame
 from service.schemas.plan import MAX_K
 from service.schemas.simulate import TrajectoryIn
+from service.schemas.types import INTEGRAL
 
 
 class SceneSummary(BaseModel):
@@ -52,4 +53,6 @@ class RenderRequest(BaseModel):
         description="the candidates' poses, as in the /plan answer"
     )
     rewards: list[float] = Field(description="one reward per candidate")
-    selected: int = Field(default=0, ge=0, description="index of the selected candidate")
+    selected: Annotated[int, Field(ge=0), INTEGRAL] = Field(
+        default=0, description="index of the selected candidate"
+    )
