@@ -24,7 +24,8 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from pydantic.json_schema import models_json_schema
+from pydantic import BaseModel
+from pydantic.json_schema import JsonSchemaMode, models_json_schema
 
 from model.worlddrive import WorldDrive
 from service.auth import PUBLIC_PATHS, ApiKeyMiddleware
@@ -99,7 +100,9 @@ def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
         return app.openapi_schema
     schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
     components = schema.setdefault("components", {}).setdefault("schemas", {})
-    models = [(model, "validation") for model in (*plan.REQUEST_MODELS, *simulate.REQUEST_MODELS)]
+    models: list[tuple[type[BaseModel], JsonSchemaMode]] = [
+        (model, "validation") for model in (*plan.REQUEST_MODELS, *simulate.REQUEST_MODELS)
+    ]
     _, definitions = models_json_schema(models, ref_template=COMPONENT_REF)
     components.update(definitions.get("$defs", {}))
     document_max_steps(schema, settings.simulation_max_steps)

@@ -3,7 +3,7 @@
 
 Enforced by :class:`ApiKeyMiddleware` for the whole app (including /docs, /metrics, unknown paths and
 any router added later), so a new router is protected without doing anything. Keys are compared in
-constant time and never logged. ``bearer_scheme`` documents the scheme in OpenAPI.
+constant time and never logged. The OpenAPI document states the scheme (``service.app``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import hashlib
 import hmac
 from collections.abc import Iterable
 
-from fastapi.security import HTTPBearer
 from pydantic import SecretStr
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -20,8 +19,6 @@ from service.errors import error_response
 
 # Paths that never need a key: liveness and readiness probes.
 PUBLIC_PATHS = frozenset({"/healthz", "/readyz"})
-
-bearer_scheme = HTTPBearer(auto_error=False, description="an API key from WORLDDRIVE_API_KEYS")
 
 
 def key_matches(presented: str, keys: Iterable[SecretStr]) -> bool:

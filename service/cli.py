@@ -1,12 +1,18 @@
-"""``worlddrive serve`` (registered by ``worlddrive.cli``)."""
+"""``worlddrive serve`` (registered by ``worlddrive.cli``). The app, uvicorn and torch are imported by
+the handler only, so ``worlddrive --help`` stays fast."""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from worlddrive.cli import CommandLine
 
 
-def register(cli) -> None:
+def register(cli: CommandLine) -> None:
     serve = cli.add_command("serve", "run the HTTP service (one process that owns the model)", _serve)
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
@@ -15,10 +21,8 @@ def register(cli) -> None:
 
 def _serve(args: argparse.Namespace) -> int:
     # Passive OpenMP waiting: idle torch threads sleep instead of spinning, so the event loop and the
-    # decode threads get the (two, shared) cores between batches. Read by OpenMP at torch import.
+    # decode threads get the cores between batches. Read by OpenMP when torch is imported (below).
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    import logging
-
     import uvicorn
 
     from service.app import create_app

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from typing import Protocol
 
 log = logging.getLogger(__name__)
 
 
-@runtime_checkable
 class Component(Protocol):
     name: str
 
@@ -60,7 +59,3 @@ class Components:
         if self.draining:
             status["service"] = (False, "draining")
         return status
-
-    @property
-    def ready(self) -> bool:
-        return all(ok for ok, _ in self.readiness().values())

@@ -27,9 +27,8 @@ class BodyLimitMiddleware:
         for name, value in scope["headers"]:
             if name == b"content-length":
                 if not value.isdigit() or int(value) > self.max_body_bytes:
-                    response = error_response(
-                        413, "body_too_large", f"request body over {self.max_body_bytes} bytes", "body"
-                    )
+                    error = too_large(self.max_body_bytes)
+                    response = error_response(error.status_code, error.code, error.reason, error.field)
                     await response(scope, receive, send)
                     return
                 break

@@ -14,6 +14,7 @@ import logging
 import re
 
 from asgi_correlation_id import CorrelationIdMiddleware, correlation_id
+from fastapi import FastAPI
 
 HEADER = "X-Request-ID"
 _ACCEPTED = re.compile(r"[A-Za-z0-9._:-]{1,128}")
@@ -29,7 +30,7 @@ def current_request_id() -> str | None:
     return correlation_id.get()
 
 
-def add_request_ids(app) -> None:
+def add_request_ids(app: FastAPI) -> None:
     """Install the middleware on ``app``; call it last, so it is outermost (401s and 413s carry IDs)."""
     app.add_middleware(CorrelationIdMiddleware, header_name=HEADER, validator=valid_request_id)
 

@@ -118,7 +118,7 @@ class PlanAPI:
 
     def _input(self, images: Sequence[np.ndarray], ego_status: EgoStatus, k: int) -> PlanInput:
         resized = resize_frames(images, self.image_size)
-        frames = self.model.prepare_frames(resized, self.image_size)  # normalise (already at size)
+        frames = self.model.prepare_frames(list(resized), self.image_size)  # normalise (already at size)
         return PlanInput(frames, ego_status.to_vector(), k, images[-1])
 
     def example_input(self, seed: int, k: int = MAX_K) -> PlanInput:

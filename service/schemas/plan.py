@@ -63,7 +63,7 @@ class EgoStatusIn(BaseModel):
     def to_ego_status(self, prefix: str = "ego_status") -> EgoStatus:
         """Validate physical bounds (finite, not absurd); errors name ``ego_status.<field>``."""
         try:
-            return EgoStatus(tuple(self.velocity), tuple(self.acceleration), self.driving_command)
+            return EgoStatus(self.velocity, self.acceleration, self.driving_command)
         except InvalidInputError as error:
             raise InvalidInputError(f"{prefix}.{error.field}", error.reason) from error
 

@@ -195,7 +195,7 @@ def job_public(job: Job) -> SimulationJobPublic:
             fraction=round(job.progress_step / total, 4) if total else 0.0,
         ),
         queue_position=job.queue_position,
-        created_at=_time(job.created_at),
+        created_at=dt.datetime.fromtimestamp(job.created_at, tz=dt.UTC),
         started_at=_time(job.started_at),
         finished_at=_time(job.finished_at),
         expires_at=_time(job.expires_at),

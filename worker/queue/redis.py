@@ -95,7 +95,9 @@ class RedisJobQueue(JobQueue):
     def __init__(self, url: str, config: QueueConfig | None = None, prefix: str = DEFAULT_PREFIX) -> None:
         self.config = config or QueueConfig()
         self.prefix = prefix
-        self.redis = redis.Redis.from_url(
+        # Replies are bytes (decode_responses off); redis-py types them as the union of every reply
+        # type of every configuration, which no call site here can narrow without a cast each.
+        self.redis: Any = redis.Redis.from_url(
             url, socket_timeout=5.0, socket_connect_timeout=2.0, health_check_interval=30
         )
         register = self.redis.register_script
@@ -127,7 +129,7 @@ class RedisJobQueue(JobQueue):
         def get(name: str) -> bytes | None:
             return fields.get(name.encode())
 
-        status = JobStatus(_text(get("status")))
+        status = JobStatus(_text(get("status")) or "")  # callers pass records that have a status
         expires_at = _float(get("expires_at"))
         if status is JobStatus.SUCCEEDED and expires_at is not None and expires_at <= now:
             status = JobStatus.EXPIRED
@@ -154,7 +156,7 @@ class RedisJobQueue(JobQueue):
             expires_at=expires_at,
             error=JobError(code, _text(get("error_message")) or "") if code else None,
             cancel_requested=get("cancel_requested") == b"1",
-            video_bytes=int(get("video_bytes")) if get("video_bytes") else None,
+            video_bytes=int(video_bytes) if (video_bytes := get("video_bytes")) else None,
             worker_id=_text(get("worker_id")),
             request_id=_text(get("request_id")),
         )
