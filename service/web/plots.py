@@ -44,6 +44,7 @@ def bev_png(candidates: np.ndarray, rewards: np.ndarray, selected: int, scene: D
 
     For a benchmark scene the road, the other agents and the expert (blue) are drawn underneath.
     """
+    # Imported here: matplotlib is the slowest import of the app, and only this picture needs it.
     import matplotlib
 
     matplotlib.use("Agg")

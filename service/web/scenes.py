@@ -29,7 +29,9 @@ def scene_index(scene_id: str) -> int | None:
 
 @lru_cache(maxsize=SCENE_COUNT)
 def load_scene(index: int) -> DrivingSample:
-    """Sample ``index`` of the test split (about a second to generate the first time)."""
+    """Sample ``index`` of the test split (generated on first use, then cached)."""
+    # Imported here: the scene generator (roads, agents, rendering) is slow to import, and a service
+    # whose page nobody opens never needs it.
     from model.data.generate import make_sample
 
     return make_sample(SCENE_SPLIT, index)

@@ -218,3 +218,10 @@ def test_api_keys_from_the_environment(monkeypatch):
     monkeypatch.setenv("WORLDDRIVE_API_KEYS", f" {KEY} , second-key-abcdef ,")
     keys = [key.get_secret_value() for key in Settings(_env_file=None).api_keys]
     assert keys == [KEY, "second-key-abcdef"]
+
+
+def test_a_default_k_above_the_largest_k_is_refused_at_start_up(model):
+    from service.schemas.plan import MAX_K
+
+    with pytest.raises(ValueError, match="WORLDDRIVE_DEFAULT_K"):
+        create_app(settings_for_tests(default_k=MAX_K + 1), model=model)
