@@ -122,10 +122,8 @@ async def form_files(form: FormData, field: str) -> list[bytes]:
 
 def form_value(form: FormData, name: str) -> object:
     """The JSON value of text part ``name`` (sent once); a text that is not JSON stays a string, so
-    the field's own rule names what it expected ("a valid integer"). Absent: ``...``."""
+    the field's own rule names what it expected ("a valid integer")."""
     values = form.getlist(name)
-    if not values:
-        return ...
     if len(values) > 1 or not isinstance(values[0], str):
         raise invalid_input(name, "send it once, as a text field holding its JSON value")
     text = values[0].strip()
@@ -151,8 +149,8 @@ async def read_frames_upload(
         unknown = sorted(set(form.keys()) - expected)
         if unknown:
             raise invalid_input(unknown[0], f"unknown form field; expected {sorted(expected)}")
-        values = {name: form_value(form, name) for name in fields.model_fields}
-        parsed = validate_json(fields, json.dumps({k: v for k, v in values.items() if v is not ...}))
+        values = {name: form_value(form, name) for name in fields.model_fields if name in form}
+        parsed = validate_json(fields, json.dumps(values))  # the same strict rules as a JSON body
         if FRAMES_FIELD not in form:
             raise invalid_input(FRAMES_FIELD, f"missing: send {NUM_HISTORY_FRAMES} files named 'frames'")
         return FramesUpload(await form_files(form, FRAMES_FIELD), parsed)

@@ -4,8 +4,8 @@ admits or sheds requests, and drains on shutdown.
 :class:`PlanService` is what the route holds (``service.deps.PlanServiceDep``). Its request steps, in
 the route's order: :meth:`admit` (before the body is read: 503 at once when the request could not be
 served in time), :meth:`preparing` around the body's parsing and :meth:`decode` (the thread pool),
-:meth:`submit` (the micro-batcher, which runs ``PlanAPI.run_batch``); the route then encodes with
-``plans.api``.
+:meth:`submit` (the micro-batcher, which runs ``PlanAPI.run_batch``), then :meth:`encode` (or
+:meth:`render_png`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from service.plan.batcher import REJECT_NOT_ACCEPTING, BatchStats, MicroBatcher,
 from service.plan.cost import BatchCostModel, RecentTimes
 from service.plan.metrics import PlanMetrics
 from service.request_ids import current_request_id
-from service.schemas.plan import MAX_K
+from service.schemas.plan import MAX_K, PlanResponse
 from worlddrive.loading import load_model
 from worlddrive.settings import Settings
 
@@ -168,6 +168,14 @@ class PlanService:
         if self.batcher is None:
             raise Rejected(REJECT_NOT_ACCEPTING, "the model is still loading")
         return await self.batcher.submit(item, deadline, label=current_request_id())
+
+    def encode(self, result: PlanResult, stats: BatchStats, decode_s: float, arrival: float) -> PlanResponse:
+        """``PlanAPI.encode_response``: the JSON answer's model."""
+        return self._api().encode_response(result, stats, decode_s, arrival)
+
+    async def render_png(self, item: PlanInput, result: PlanResult) -> bytes:
+        """``PlanAPI.render_png`` in the thread pool: the current frame with the candidates drawn."""
+        return await run_in_threadpool(self._api().render_png, item, result)
 
     def _api(self) -> PlanAPI:
         if self.api is None:

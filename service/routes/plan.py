@@ -17,7 +17,6 @@ from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import Response
 from pydantic import Field
 from pydantic.json_schema import SkipJsonSchema
-from starlette.concurrency import run_in_threadpool
 
 from service.deps import PlanServiceDep
 from service.errors import ApiError, client_closed
@@ -114,15 +113,13 @@ async def plan(
                 item, decode_s = await plans.decode(upload)
             # 3. Submit: the micro-batcher runs the batch; a client that leaves is dropped before it.
             result, stats = await unless_disconnected(request, plans.submit(item, deadline))
-            # 4. Encode.
-            api = plans.api
-            assert api is not None  # decode needed it
+            # 4. Encode: the PlanResponse as JSON, or the frame with the candidates drawn.
             if render == "png":
-                png = await run_in_threadpool(api.render_png, item, result)
+                png = await plans.render_png(item, result)
                 return Response(
                     png, media_type="image/png", headers={"X-Selected-Candidate": str(result.selected)}
                 )
-            body = api.encode_response(result, stats, decode_s, arrival)
+            body = plans.encode(result, stats, decode_s, arrival)
             return Response(body.model_dump_json(), media_type=JSON)
     except Rejected as rejection:
         retry = str(plans.settings.retry_after_s)
