@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from service_testkit import EGO, form, frame_files, image_bytes
 
-from model.types import NUM_POSES
-from service.planner import PlanInput
-from service.schemas import SUB_SCORE_NAMES, PlanResponse
+from model.types import NUM_POSES, InvalidInputError
+from service.plan.api import PlanInput
+from service.schemas.plan import SUB_SCORE_NAMES, PlanResponse
 
 
 def check_plan(body: dict, k: int) -> PlanResponse:
@@ -109,17 +109,40 @@ def test_concurrent_requests_with_different_k(client):
 
 
 def test_mixed_k_batch_equals_separate_runs(client):
-    engine = client.app.state.planner.engine
-    small = engine.example_input(1, k=2)
-    large = engine.example_input(2, k=7)
-    together = engine.run_batch([small, large])
-    alone_small = engine.run_batch([PlanInput(small.frames, small.ego_status, 2)])[0]
-    alone_large = engine.run_batch([large])[0]
+    api = client.app.state.plan_service.api
+    small = api.example_input(1, k=2)
+    large = api.example_input(2, k=7)
+    together = api.run_batch([small, large])
+    alone_small = api.run_batch([PlanInput(small.frames, small.ego_status, 2, small.current_frame)])[0]
+    alone_large = api.run_batch([large])[0]
     for batched, alone in ((together[0], alone_small), (together[1], alone_large)):
         assert batched.trajectories.shape == alone.trajectories.shape
         np.testing.assert_allclose(batched.trajectories, alone.trajectories, atol=1e-3)
         np.testing.assert_allclose(batched.rewards, alone.rewards, atol=1e-3)
         assert batched.selected == alone.selected
+
+
+def test_the_models_per_row_k_selects_within_each_rows_own_candidates(model):
+    """WorldDrive.plan with one k per row: each row's candidates and selection equal a run with its k."""
+    import torch
+
+    height, width = model.planner_image_size
+    generator = torch.Generator().manual_seed(0)
+    frames = torch.rand(3, 4, 3, height, width, generator=generator) * 2 - 1
+    ego = torch.zeros(3, 8)
+    ego[:, 1], ego[:, 4] = 1.0, torch.tensor([2.0, 9.0, 16.0])
+    ks = [1, 16, 3]
+    together = model.plan(frames, ego, ks)
+    assert together.trajectories.shape[:2] == (3, 16)
+    for row, k in enumerate(ks):
+        alone = model.plan(frames[row : row + 1], ego[row : row + 1], k)
+        torch.testing.assert_close(together.trajectories[row, :k], alone.trajectories[0], atol=1e-4, rtol=0)
+        torch.testing.assert_close(together.rewards[row, :k], alone.rewards[0], atol=1e-4, rtol=0)
+        assert int(together.selected[row]) == int(alone.selected[0]) < k
+    with pytest.raises(InvalidInputError, match="one per row"):
+        model.plan(frames, ego, [1, 2])
+    with pytest.raises(InvalidInputError, match="within 1..16"):
+        model.plan(frames, ego, [1, 17, 3])
 
 
 # ------------------------------------------------------------------------------------ bad input
