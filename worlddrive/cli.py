@@ -15,8 +15,8 @@ from collections.abc import Callable, Sequence
 
 # Modules that add sub-commands, in the order they appear in --help.
 COMMAND_MODULES: tuple[str, ...] = (
-    "model.evaluation.cli",  # eval baselines
-    "model.training.cli",  # train vae|world-model|planner|rewarder|all, eval plan|world-model
+    "model.evaluation.cli",  # eval baselines|plan|world-model|planner-heads, bench data
+    "model.training.cli",  # train vae|world-model|planner|rewarder|all
     "model.export.cli",  # export
     "service.cli",  # serve
     "worker.cli",  # worker
