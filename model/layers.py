@@ -117,7 +117,7 @@ class TransformerDecoder(nn.Module):
 
     def __init__(self, dim: int, config: DecoderConfig) -> None:
         super().__init__()
-        self.layers = nn.ModuleList(
+        self.layers: list[DecoderLayer] = nn.ModuleList(  # type: ignore[assignment]  # typed items
             DecoderLayer(dim, config.heads, config.ffn, config.dropout) for _ in range(config.layers)
         )
 

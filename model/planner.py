@@ -14,6 +14,7 @@ simulation logits (on F), combined into the WoTE/NAVSIM log-sum score S.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -59,7 +60,7 @@ def planner_scores(imitation_logits: torch.Tensor, sim_logits: torch.Tensor) -> 
     for index, key in enumerate(SIM_KEYS):
         sub[key] = sims[..., index]
     log_sig = F.logsigmoid(sim_logits.float())
-    weighted = sum(weight * sub[key] for key, weight in WEIGHTED_TERMS.items())
+    weighted = cast(torch.Tensor, sum(weight * sub[key] for key, weight in WEIGHTED_TERMS.items()))
     score = (
         SCORE_WEIGHTS["imitation"] * log_im
         + SCORE_WEIGHTS["nc"] * log_sig[..., SIM_KEYS.index("nc")]
@@ -100,8 +101,8 @@ class MultiModalPlanner(nn.Module):
         self.sim_heads = nn.ModuleList(head(d, 128, 1) for _ in SIM_KEYS)
         for module in (self.visual_projector, self.ego_status_encoder, self.traj_projector, self.decoder):
             init_normal(module)
-        for module in (self.offset_head, self.imitation_head, self.sim_heads):
-            init_normal(module)
+        for head_module in (self.offset_head, self.imitation_head, self.sim_heads):
+            init_normal(head_module)
         self._query_cache: tuple[tuple, tuple[torch.Tensor, torch.Tensor]] | None = None
 
     def inherit(
@@ -220,5 +221,5 @@ def planner_loss(
     offset = F.l1_loss(output.offsets[rows, nearest], offset_target)
     simulation = SIM_BCE_SCALE * F.binary_cross_entropy_with_logits(output.sim_logits, sim_targets.float())
     parts = {"imitation": imitation, "offset": offset, "simulation": simulation}
-    total = sum(PLAN_LOSS_WEIGHTS[key] * value for key, value in parts.items())
+    total = cast(torch.Tensor, sum(PLAN_LOSS_WEIGHTS[key] * value for key, value in parts.items()))
     return total, parts

@@ -48,6 +48,9 @@ class FutureAwareRewarder(nn.Module):
         # 0. Per-feature standardisation of the candidate tokens e_k (saved, not learnt; identity until
         #    fitted). The frozen trajectory encoder's tokens share a large common part and differ
         #    between candidates by a small fraction of it; read raw, the rewarder did not learn to rank.
+        self.candidate_mean: torch.Tensor
+        self.candidate_std: torch.Tensor
+        self.query_positions: torch.Tensor
         self.register_buffer("candidate_mean", torch.zeros(d))
         self.register_buffer("candidate_std", torch.ones(d))
         # 1. Future-scene queries with positions over the world-model latent grid.

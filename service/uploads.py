@@ -68,7 +68,7 @@ def decode_image(
             if width < 1 or height < 1 or width * height > max_pixels:
                 raise invalid_input(field, f"{width}x{height} pixels is outside 1..{max_pixels} pixels")
             if min_size is not None and image.format == "JPEG":
-                image.draft("RGB", (min_size[1], min_size[0]))  # type: ignore[attr-defined]
+                image.draft("RGB", (min_size[1], min_size[0]))
             image.load()
             if image.mode != "RGB":  # grayscale, palette, RGBA, CMYK, 16-bit ...
                 image = image.convert("RGB")

@@ -139,6 +139,7 @@ def simulate_path(
         t = start_time_s + k * DT_S
         for i, vehicle in enumerate(vehicles):
             if vehicle.behaviour == "scripted":
+                assert vehicle.scripted_s is not None  # a scripted vehicle carries its positions
                 new_s = float(vehicle.scripted_s[k])
                 if k > 0:
                     v[i] = (new_s - s[i]) / DT_S

@@ -390,7 +390,7 @@ def render_view(
     ground = cv2.remap(
         raster, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS.tolist()
     )
-    image = ground.astype(np.float32)
+    image: np.ndarray = ground.astype(np.float32)
     image -= sky
     image *= 1.0 - fog
     image += sky

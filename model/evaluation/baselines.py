@@ -28,8 +28,8 @@ class Planner(ABC):
 
     def plan_batch(self, inputs: list[AgentInput], samples: list[DrivingSample] | None = None) -> np.ndarray:
         """(B, 8, 3) plans; override for batched models."""
-        samples = samples if samples is not None else [None] * len(inputs)
-        return np.stack([self.plan(i, s) for i, s in zip(inputs, samples, strict=True)])
+        rows: list[DrivingSample | None] = list(samples) if samples is not None else [None] * len(inputs)
+        return np.stack([self.plan(i, s) for i, s in zip(inputs, rows, strict=True)])
 
     def plan_previous_batch(
         self, inputs: list[AgentInput], samples: list[DrivingSample] | None = None

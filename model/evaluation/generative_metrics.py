@@ -169,6 +169,9 @@ class _BatchNorm(nn.Module):
 
     def __init__(self, channels: int) -> None:
         super().__init__()
+        self.mean: torch.Tensor
+        self.var: torch.Tensor
+        self.bias: torch.Tensor
         self.register_buffer("mean", torch.zeros(channels))
         self.register_buffer("var", torch.ones(channels))
         self.register_buffer("bias", torch.zeros(channels))

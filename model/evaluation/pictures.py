@@ -91,8 +91,8 @@ def bev_image(
         cv2.polylines(image, [px(future)], False, (200, 200, 200), 1, cv2.LINE_AA, 4)
         pose = agents.poses[i, T0_INDEX]
         corners = box_corners(pose[:2], pose[2], agents.sizes[i, 0], agents.sizes[i, 1])
-        color = tuple(int(c) for c in agents.colors[i])
-        cv2.fillPoly(image, [px(corners)], color, cv2.LINE_AA, 4)
+        agent_color = tuple(int(c) for c in agents.colors[i])
+        cv2.fillPoly(image, [px(corners)], agent_color, cv2.LINE_AA, 4)
         cv2.polylines(image, [px(corners)], True, (20, 20, 20), 1, cv2.LINE_AA, 4)
     order = np.argsort(values) if values is not None else np.arange(len(plans))
     for k in order:

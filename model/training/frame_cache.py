@@ -109,6 +109,16 @@ def _render_in_worker(index: int) -> tuple[int, dict[str, np.ndarray]]:
 class FrameCache:
     """Read access to a built cache directory: ``cache.history[i]`` etc. are memory-mapped arrays."""
 
+    # One memory-mapped array per name of ``array_layout``.
+    history: np.ndarray
+    future: np.ndarray
+    cf_future: np.ndarray
+    cf_trajectory: np.ndarray
+    expert: np.ndarray
+    ego: np.ndarray
+    anchor_sims: np.ndarray
+    anchor_pdms: np.ndarray
+
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         meta_path = self.root / "meta.json"

@@ -90,7 +90,8 @@ def batch_indices(
 
 def parameter_groups(module: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
     """AdamW groups: weight decay on matrices and kernels, none on biases, norms and other 1-D tensors."""
-    decay, no_decay = [], []
+    decay: list[nn.Parameter] = []
+    no_decay: list[nn.Parameter] = []
     for parameter in module.parameters():
         if not parameter.requires_grad:
             continue
@@ -242,7 +243,7 @@ def train(
             values = {key: float(np.mean(v)) for key, v in window.items()}
             local_loss = values["loss"]
             values = mean_across_replicas(values, context)
-            values["lr"] = schedule.get_last_lr()[0]
+            values["lr"] = float(schedule.get_last_lr()[0])
             log.write(done, values)
             bar.set_postfix(loss=f"{values['loss']:.4f}")
             last_values = values

@@ -19,7 +19,7 @@ FLAGS = {"amx": "amx_tile", "avx512_bf16": "avx512_bf16", "avx512": "avx512f", "
 
 def cpu_info() -> dict[str, Any]:
     """CPU model name, logical cores and the FLAGS (from /proc/cpuinfo where it exists)."""
-    model, flags = platform.processor() or platform.machine(), set()
+    model, flags = platform.processor() or platform.machine(), set[str]()
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.is_file():
         for line in cpuinfo.read_text().splitlines():

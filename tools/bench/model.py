@@ -104,7 +104,7 @@ def measure_runtimes(
     frames = torch.rand(batch, 4, 3, height, width, generator=generator) * 2 - 1
     ego = torch.randn(batch, 8, generator=generator)
     previous = model.plan_runtime
-    samples = {name: {stage: [] for stage in STAGES} for name in runtimes}
+    samples: dict[str, dict[str, list[float]]] = {name: {stage: [] for stage in STAGES} for name in runtimes}
     cpu_ms: dict[str, list[float]] = {name: [] for name in runtimes}
     try:
         for index in range(warmup + runs):
