@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test lint format bench clean browser
+.PHONY: install run test test-fast lint format bench clean browser
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,10 @@ run: install
 
 test: lint browser
 	$(BIN)/python -m pytest
+
+# The unit subset: no live servers, browser, worker processes or training runs (tests/conftest.py).
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow"
 
 # Headless Chromium for tests/web/test_browser.py: Debian's chromium + chromium-driver, installed when
 # missing and we are root (a fresh Debian machine or container); otherwise the test says how and skips.

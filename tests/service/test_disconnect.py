@@ -24,6 +24,14 @@ def scalar(text: str, name: str) -> float:
     return float(re.search(rf"^{re.escape(name)} (\S+)$", text, re.M).group(1))
 
 
+def handled(metrics: str) -> float:
+    """/plan requests whose handler has started: those in flight plus those answered."""
+    answered = sum(
+        float(value) for value in re.findall(r"^plan_requests_total\{[^}]*\} (\S+)$", metrics, re.M)
+    )
+    return scalar(metrics, "plan_inflight") + answered
+
+
 def test_requests_of_clients_that_left_are_not_run(model):
     app = make_client(model, max_batch_size=1, warmup=False).app
     with socket.socket() as probe:
@@ -51,7 +59,11 @@ def test_requests_of_clients_that_left_are_not_run(model):
             sock = socket.create_connection(("127.0.0.1", port))
             sock.sendall(request)
             leaving.append(sock)
-        time.sleep(0.05)
+        # The clients leave once the server handles all nine (a request still unread when its client
+        # leaves never reaches the app, and would be counted nowhere).
+        handling = time.monotonic() + 30
+        while handled(httpx.get(f"{base}/metrics").text) < 9 and time.monotonic() < handling:
+            time.sleep(0.01)
         for sock in leaving:
             sock.close()  # the clients leave while their requests wait
         kept.settimeout(30)
