@@ -60,36 +60,41 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
-from scipy.interpolate import CubicSpline
 from scipy.signal import savgol_filter
 
 from model.data.agents import DT_S, T0_INDEX, AgentTracks
 from model.data.geometry import box_corners, boxes_overlap, convex_overlap
 from model.data.roads import RoadMap
 from model.data.traffic_lights import TrafficLights
+from model.evaluation.ego import (
+    EGO_FRONT_M,
+    EGO_LENGTH_M,
+    EGO_REAR_M,
+    EGO_WIDTH_M,
+    NUM_STATES,
+    REAR_AXLE_TO_CENTER_M,
+    STATE_AX,
+    STATE_AY,
+    STATE_HEADING,
+    STATE_VX,
+    STATE_VY,
+    STATE_X,
+    STATE_Y,
+    ego_boxes,
+    poses_to_states,
+    trajectories_to_states,
+)
+from model.evaluation.reactive import ReactiveTraffic
 from model.types import (
     MAX_POSE_DISTANCE_M,
     NUM_POSES,
-    POSE_INTERVAL_S,
     InvalidInputError,
     validate_trajectory,
 )
 
-if TYPE_CHECKING:
-    from model.evaluation.reactive import ReactiveTraffic
-
-# nuPlan's get_pacifica_parameters()
-EGO_LENGTH_M = 5.176
-EGO_WIDTH_M = 2.297
-REAR_AXLE_TO_CENTER_M = 1.461
-EGO_FRONT_M = REAR_AXLE_TO_CENTER_M + EGO_LENGTH_M / 2  # rear axle to front bumper
-EGO_REAR_M = EGO_LENGTH_M / 2 - REAR_AXLE_TO_CENTER_M
-
-NUM_STATES = NUM_POSES * int(round(POSE_INTERVAL_S / DT_S)) + 1  # 41
 TTC_STEPS = np.arange(0, 10, 3)  # 0, 0.3, 0.6, 0.9 s
 STOPPED_EGO_SPEED = 5e-2  # collision classification (nuPlan)
 STOPPED_TRACK_SPEED = 5e-2
@@ -213,69 +218,6 @@ class PDMResult:
         if self.extended is None:
             raise ValueError("EPDMS was not computed: score with PDMScorerConfig(extended_metrics=True)")
         return self.extended.row(index)
-
-
-# ---------------------------------------------------------------------------------------------
-# 8 poses -> 41 states
-
-STATE_X, STATE_Y, STATE_HEADING, STATE_VX, STATE_VY, STATE_AX, STATE_AY = range(7)
-
-
-def trajectories_to_states(
-    trajectories: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray | None = None
-) -> np.ndarray:
-    """(N, 8, 3) plans -> (N, 41, 7) states [x, y, heading, vx, vy, ax, ay] at 10 Hz (module docstring).
-
-    ``velocity`` is the ego's current (vx, vy); ``acceleration`` is accepted for interface symmetry
-    (a cubic spline can clamp only one derivative at t = 0; we clamp the velocity).
-    """
-    del acceleration
-    trajectories = np.asarray(trajectories, dtype=np.float64)
-    n = trajectories.shape[0]
-    knots_t = np.arange(NUM_POSES + 1) * POSE_INTERVAL_S
-    poses = np.concatenate([np.zeros((n, 1, 3)), trajectories], axis=1)  # (N, 9, 3)
-    headings = np.unwrap(poses[..., 2], axis=1)
-    t = np.arange(NUM_STATES) * DT_S
-    start_velocity = np.broadcast_to(np.asarray(velocity, dtype=np.float64), (n, 2))
-    xy = np.moveaxis(poses[..., :2], 1, 0)  # (9, N, 2)
-    spline = CubicSpline(knots_t, xy, axis=0, bc_type=((1, start_velocity), "not-a-knot"))
-    position = np.moveaxis(spline(t), 0, 1)
-    vel = np.moveaxis(spline(t, 1), 0, 1)
-    acc = np.moveaxis(spline(t, 2), 0, 1)
-    heading = CubicSpline(knots_t, headings.T, axis=0)(t).T
-    c, s = np.cos(heading), np.sin(heading)
-    states = np.empty((n, NUM_STATES, 7))
-    states[..., STATE_X] = position[..., 0]
-    states[..., STATE_Y] = position[..., 1]
-    states[..., STATE_HEADING] = heading
-    states[..., STATE_VX] = c * vel[..., 0] + s * vel[..., 1]
-    states[..., STATE_VY] = -s * vel[..., 0] + c * vel[..., 1]
-    states[..., STATE_AX] = c * acc[..., 0] + s * acc[..., 1]
-    states[..., STATE_AY] = -s * acc[..., 0] + c * acc[..., 1]
-    return states
-
-
-def poses_to_states(poses: np.ndarray) -> np.ndarray:
-    """(T, 3) rear-axle poses at 10 Hz (a log) -> (T, 7) states, derivatives by finite differences."""
-    poses = np.asarray(poses, dtype=np.float64)
-    heading = np.unwrap(poses[:, 2])
-    vel = np.gradient(poses[:, :2], DT_S, axis=0, edge_order=2)
-    acc = np.gradient(vel, DT_S, axis=0, edge_order=2)
-    c, s = np.cos(heading), np.sin(heading)
-    states = np.empty((len(poses), 7))
-    states[:, STATE_X], states[:, STATE_Y], states[:, STATE_HEADING] = poses[:, 0], poses[:, 1], heading
-    states[:, STATE_VX] = c * vel[:, 0] + s * vel[:, 1]
-    states[:, STATE_VY] = -s * vel[:, 0] + c * vel[:, 1]
-    states[:, STATE_AX] = c * acc[:, 0] + s * acc[:, 1]
-    states[:, STATE_AY] = -s * acc[:, 0] + c * acc[:, 1]
-    return states
-
-
-def ego_boxes(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (..., 4, 2: FL, RL, RR, FR) and centres (..., 2) of the ego box for rear-axle states."""
-    heading = states[..., STATE_HEADING]
-    center = states[..., :2] + REAR_AXLE_TO_CENTER_M * np.stack([np.cos(heading), np.sin(heading)], -1)
-    return box_corners(center, heading, EGO_LENGTH_M, EGO_WIDTH_M), center
 
 
 # ---------------------------------------------------------------------------------------------
@@ -742,3 +684,37 @@ class PDMScorer:
             1.0,
             np.where(worst < cfg.driving_direction_violation_m, 0.5, 0.0),
         )
+
+
+# the ego geometry lives in ``model.evaluation.ego``; these names stay importable from here
+__all__ = [
+    "EGO_FRONT_M",
+    "EGO_LENGTH_M",
+    "EGO_REAR_M",
+    "EGO_WIDTH_M",
+    "EPDMS_CONFIG",
+    "EPDMS_METRIC_NAMES",
+    "METRIC_NAMES",
+    "NUM_STATES",
+    "REACTIVE_EPDMS_CONFIG",
+    "REAR_AXLE_TO_CENTER_M",
+    "STATE_AX",
+    "STATE_AY",
+    "STATE_HEADING",
+    "STATE_VX",
+    "STATE_VY",
+    "STATE_X",
+    "STATE_Y",
+    "ExtendedMetrics",
+    "PDMResult",
+    "PDMScorer",
+    "PDMScorerConfig",
+    "ReactiveTraffic",
+    "ScorerContext",
+    "comfort_checks",
+    "comfort_signals",
+    "ego_boxes",
+    "extended_comfort",
+    "poses_to_states",
+    "trajectories_to_states",
+]

@@ -18,9 +18,10 @@ from scipy.spatial import cKDTree
 
 from model.data.agents import DT_S, T0_INDEX, IDMParams
 from model.data.geometry import Path
+from model.evaluation.ego import EGO_LENGTH_M, STATE_VX, STATE_VY, ego_boxes
 
 EGO_IN_LANE_M = 2.0  # lateral distance of the ego centre from a lane centreline to count as in it
-EGO_HALF_LENGTH_M = 5.176 / 2
+EGO_HALF_LENGTH_M = EGO_LENGTH_M / 2
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,6 @@ class ReactiveTraffic:
 
     def simulate(self, ego_states: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """Agents' (N, A, H, 3) poses (box centre, heading) and (N, A, H, 2) velocities from t = 0."""
-        from model.evaluation.pdm import ego_boxes
-
         n, n_time = ego_states.shape[:2]
         count = len(self.agents)
         _, centers = ego_boxes(ego_states)
@@ -107,7 +106,7 @@ class ReactiveTraffic:
                 eg = np.where(
                     ego_in[agent.lane][:, k] & (es > cur_s[:, i]), es - EGO_HALF_LENGTH_M - front_of, np.inf
                 )
-                ego_speed = np.hypot(*ego_states[:, min(k, n_time - 1), 3:5].T)
+                ego_speed = np.hypot(*ego_states[:, min(k, n_time - 1), [STATE_VX, STATE_VY]].T)
                 closer = eg < gap
                 gap, lead_v = np.where(closer, eg, gap), np.where(closer, ego_speed, lead_v)
                 cur_a[:, i] = _idm(agent, cur_v[:, i], cur_a[:, i], gap, lead_v, t)
