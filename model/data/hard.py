@@ -41,7 +41,7 @@ from model.data.generate import (
 )
 from model.data.geometry import Path, box_corners, convex_overlap, poses_to_global, poses_to_local, rotation
 from model.data.roads import Marking, build_intersection
-from model.data.sample import POSE_TIMES_S, DrivingSample
+from model.data.sample import POSE_TIMES_S, PREVIOUS_FRAME_S, DrivingSample
 from model.data.traffic_lights import GREEN, RED, YELLOW, TrafficLights
 from model.evaluation.pdm import (
     EGO_FRONT_M,
@@ -64,6 +64,7 @@ STAGE_TWO_OFFSETS_M = ((0.0, 0.0), (0.0, 1.0), (0.0, -1.0), (3.0, 0.0), (-3.0, 0
 LONG_END_S = STAGE_TWO_START_S + 5.0  # the world is simulated to the follow-ups' timeline end
 LONG_STEPS = int(round((LONG_END_S - TIMELINE_START_S) / DT_S)) + 1
 STAGE_TWO_OFFSET_STEPS = int(round(STAGE_TWO_START_S / DT_S))
+PREVIOUS_FRAME_STEPS = int(round(PREVIOUS_FRAME_S / DT_S))  # the previous frame is 0.5 s earlier
 STOP_LINE_GAP_M = 1.5  # stop line this far before the intersection box
 STOP_LINE_DEPTH_M = 0.5
 YELLOW_S = 3.0
@@ -200,12 +201,16 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
                 paths[path_id], vehicles, LONG_STEPS + warm, TIMELINE_START_S - WARMUP_S, s_stop, state
             )
             runs |= {n: PathRun(r.s[warm:], r.v[warm:], r.a[warm:]) for n, r in settled.items()}
+            # the ego's warm-up just before the timeline: the previous frame's oldest history
+            pre = slice(warm - PREVIOUS_FRAME_STEPS, warm)
+            ego_before = PathRun(settled["ego"].s[pre], settled["ego"].v[pre], settled["ego"].a[pre])
         else:
             runs |= _simulate_signalled(
                 paths[path_id], vehicles, LONG_STEPS, TIMELINE_START_S, s_stop, state[warm:]
             )
 
     ego_global_long, _ = _run_to_poses(route, runs["ego"])
+    ego_global_before, _ = _run_to_poses(route, ego_before)
     if runs["ego"].s[T0_INDEX] + EGO_FRONT_M > s_stop_route - 0.5:
         return None  # the ego starts at or past its stop line: nothing to test
     light_states = np.stack([phase[group][warm:] for _, _, _, group in signals])
@@ -229,9 +234,14 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
     names = list(traffic.meta)
 
     def scene(origin_step: int, offset: tuple[float, float], token: str, synthetic: bool):
-        """A sample whose t = 0 is long-timeline step ``T0_INDEX + origin_step``, the ego shifted."""
-        window = slice(origin_step, origin_step + TIMELINE_STEPS)
-        ego_global = ego_global_long[window].copy()
+        """A sample whose t = 0 is long-timeline step ``T0_INDEX + origin_step``, the ego shifted.
+
+        ``origin_step`` may be down to ``-PREVIOUS_FRAME_STEPS`` (the previous frame): the ego's
+        history then reaches into its warm-up run, and the other agents, lights and obstacles hold
+        their first timeline state for those history steps (never scored)."""
+        steps = origin_step + np.arange(TIMELINE_STEPS)
+        window = np.maximum(steps, 0)
+        ego_global = np.concatenate([ego_global_before, ego_global_long])[steps + PREVIOUS_FRAME_STEPS]
         anchor = ego_global[T0_INDEX]
         shift = rotation(anchor[2]) @ np.asarray(offset)
         ego_global[:, :2] += shift
@@ -309,7 +319,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
         return None
     kept_names = [n for n, k in zip(names, keep, strict=True) if k]
 
-    def finish(parts: dict, follow_ups: tuple) -> DrivingSample:
+    def finish(parts: dict, follow_ups: tuple, previous: DrivingSample | None = None) -> DrivingSample:
         agents = parts["agents"].subset(keep)
         k0 = parts["k0"]
         leaders = [
@@ -344,6 +354,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
             reactive=reactive,
             follow_ups=follow_ups,
             synthetic=parts["synthetic"],
+            previous_frame=previous,
         )
         ref = PDMScorer(EPDMS_CONFIG).score(
             proposals, replace(sample.scorer_context(), human_trajectory=None), joint=True
@@ -388,19 +399,49 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
         }
         return ReactiveTraffic(lanes=lanes, agents=tuple(reactive_agents), obstacles=obstacles)
 
-    follow_ups = []
+    # NAVSIM's two-stage mapping pairs the current frame and its previous frame (0.5 s earlier), each
+    # with follow-ups: at 4 s after the current frame and at 3.5 s (4 s after the previous frame),
+    # the same offsets around the expert's pose there. A pair whose ego would start overlapping
+    # an agent is not generated (NAVSIM would score that as a collision at t = 0).
+    previous_token = f"{HARD_SPLIT}-{index:07d}@-{PREVIOUS_FRAME_S:g}s"
+    previous_first = scene(-PREVIOUS_FRAME_STEPS, (0.0, 0.0), previous_token, False)
+    follow_ups, previous_follow_ups = [], []
     for j, offset in enumerate(STAGE_TWO_OFFSETS_M):
         token = f"{HARD_SPLIT}-{index:07d}/stage2-{j}"
         parts = centre if offset == (0.0, 0.0) else scene(STAGE_TWO_OFFSET_STEPS, offset, token, True)
+        previous_parts = scene(
+            STAGE_TWO_OFFSET_STEPS - PREVIOUS_FRAME_STEPS, offset, f"{previous_token}/stage2-{j}", True
+        )
+        if _starts_overlapping(parts, keep) or _starts_overlapping(previous_parts, keep):
+            continue
         start = poses_to_local(parts["origin"][None], first["origin"])[0]
         follow_ups.append((start, finish(parts, ())))
-    sample = finish(first, tuple(follow_ups))
+        previous_start = poses_to_local(previous_parts["origin"][None], previous_first["origin"])[0]
+        previous_follow_ups.append((previous_start, finish(previous_parts, ())))
+    previous = finish(previous_first, tuple(previous_follow_ups))
+    sample = finish(first, tuple(follow_ups), previous)
     check = PDMScorer(EPDMS_CONFIG).score(
         sample.expert_trajectory, replace(sample.scorer_context(), human_trajectory=None)
     )
     if check.extended.tlc[0] < 1.0 or check.extended.nc[0] < 1.0:
         return None
     return sample
+
+
+def _starts_overlapping(parts: dict, keep: np.ndarray) -> bool:
+    """Whether the ego box of a scene at its t = 0 intersects a kept agent's box there."""
+    agents = parts["agents"].subset(keep)
+    if not len(agents):
+        return False
+    pose = parts["ego_poses"][T0_INDEX]
+    centre = pose[:2] + REAR_AXLE_TO_CENTER_M * np.array([np.cos(pose[2]), np.sin(pose[2])])
+    ego_box = box_corners(centre, np.asarray(pose[2]), EGO_LENGTH_M, EGO_WIDTH_M)
+    at_t0 = agents.poses[:, T0_INDEX]
+    agent_box = box_corners(at_t0[:, :2], at_t0[:, 2], agents.sizes[:, 0], agents.sizes[:, 1])
+    hits = convex_overlap(ego_box[None], agent_box)
+    if agents.valid is not None:
+        hits &= agents.valid[:, T0_INDEX]
+    return bool(hits.any())
 
 
 def make_hard_sample(index: int) -> DrivingSample:

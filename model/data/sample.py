@@ -101,6 +101,8 @@ class DrivingSample:
     reactive: ReactiveTraffic | None = None
     follow_ups: tuple[Any, ...] = ()  # stage-2 scenes: (start (3,) in this frame, DrivingSample)
     synthetic: bool = False  # a stage-2 follow-up: no human-penalty filter (NAVSIM)
+    # hard split: this scene 0.5 s earlier, with its own follow-ups (NAVSIM's two-stage previous frame)
+    previous_frame: Any = None
 
     @property
     def driving_command(self) -> str:

@@ -55,7 +55,7 @@ def _baselines(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.epdms import epdms_mode
+    from model.evaluation.epdms import epdms_mode, navsim_version
     from model.evaluation.runner import evaluate, format_table
 
     try:
@@ -86,6 +86,7 @@ def _baselines(args: argparse.Namespace) -> int:
         out = {
             "split": args.split,
             "metric": args.metric,
+            "navsim_version": navsim_version(args.metric),
             "traffic": traffic,
             "stages": stages,
             "samples": len(samples),

@@ -63,6 +63,7 @@ from functools import lru_cache
 
 import numpy as np
 import shapely
+import shapely.ops
 from scipy.signal import savgol_filter
 
 from model.data.agents import DT_S, T0_INDEX, AgentTracks
@@ -86,6 +87,7 @@ from model.evaluation.ego import (
     ego_boxes,
     poses_to_states,
     trajectories_to_states,
+    yaw_derivatives,
 )
 from model.evaluation.reactive import ReactiveTraffic
 from model.types import (
@@ -112,7 +114,17 @@ MAX_ABS_YAW_RATE = 0.95
 
 METRIC_NAMES = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms")
 EPDMS_METRIC_NAMES = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms")
-HUMAN_FILTERED_METRICS = ("nc", "dac", "ddc", "tlc", "ttc", "lk", "hc")
+HUMAN_FILTERED_METRICS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
+
+# The NAVSIM code each scorer follows (autonomousvision/navsim): v1 PDMS and v2 EPDMS
+NAVSIM_V1_VERSION = "navsim v1.1 (tag v1.1 @ 0811876)"
+NAVSIM_VERSION = "navsim v2.2 (main @ 0a380a9; tag v2.2 @ 359c7f7 has the same scoring code)"
+
+# NAVSIM v2 comfort windows (pdm_comfort_metrics.py, navsim main) and the human past it uses
+V2_ACCEL_WINDOW = 8  # _extract_ego_acceleration
+V2_JERK_WINDOW = 15  # _extract_ego_jerk
+YAW_WINDOW = 5  # _approximate_derivatives' default (_extract_ego_yaw_rate does not forward its window)
+HC_HISTORY_DROPPED = 2  # the past is sampled over [start, end) and its last sample dropped
 
 # NAVSIM v2 two-frame extended comfort: RMS bounds of the differences between consecutive plans
 PREVIOUS_FRAME_S = 0.5
@@ -275,21 +287,89 @@ def comfort_checks(states: np.ndarray) -> np.ndarray:
     )
 
 
-def comfort_signals(states: np.ndarray) -> np.ndarray:
-    """(N, T, 4) acceleration magnitude, jerk, yaw rate, yaw acceleration, filtered as in comfort_checks."""
-    n_time = states.shape[1]
-    accel = _smoothed_acceleration(np.hypot(states[..., STATE_AX], states[..., STATE_AY]))
-    jerk = _derivative(accel, n_time, 2, 1)
+def history_comfort_checks(states: np.ndarray, yaw_rate: np.ndarray, yaw_accel: np.ndarray) -> np.ndarray:
+    """(N, 6) booleans of NAVSIM v2's comfort checks, in ``comfort_checks``' order.
+
+    ``ego_is_comfortable`` in ``pdm_comfort_metrics.py`` (navsim main): accelerations smoothed with
+    window 8 (``_extract_ego_acceleration``), jerks with window 15 (``_extract_ego_jerk``), yaw
+    terms with window 5 (``_approximate_derivatives``' default). Longitudinal and lateral
+    accelerations are read at the box centre (``state_array_to_center_state_array``), where
+    ``get_acceleration_shifted`` adds displacement x (w^2 + dw/dt) to both axes of a rear-axle
+    acceleration; the displacement is (1.461 m, 0), so ax gains 1.461 (w^2 + dw/dt) and ay nothing.
+    ``yaw_rate`` and ``yaw_accel`` (N, T) stand for the states' angular velocity and acceleration.
+    """
+    ax, ay = states[..., STATE_AX], states[..., STATE_AY]
+    center_ax = ax + REAR_AXLE_TO_CENTER_M * (yaw_rate**2 + yaw_accel)
+    lon_accel = _smoothed_acceleration(center_ax, V2_ACCEL_WINDOW)
+    lat_accel = _smoothed_acceleration(ay, V2_ACCEL_WINDOW)
+    magnitude = _smoothed_acceleration(np.hypot(ax, ay), V2_ACCEL_WINDOW)
+    jerk = np.round(_derivative(magnitude, V2_JERK_WINDOW, 2, 1), 8)
+    lon_jerk = np.round(_derivative(lon_accel, V2_JERK_WINDOW, 2, 1), 8)
     heading = np.unwrap(states[..., STATE_HEADING], axis=-1)
-    return np.stack([accel, jerk, _derivative(heading, 5, 2, 1), _derivative(heading, 5, 3, 2)], -1)
+    yaw_acceleration = np.round(_derivative(heading, YAW_WINDOW, 3, 2), 8)
+    yaw_rate_smoothed = np.round(_derivative(heading, YAW_WINDOW, 2, 1), 8)
+    return np.stack(
+        [
+            _within(lon_accel, MIN_LON_ACCEL, MAX_LON_ACCEL),
+            _within(lat_accel, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
+            _within(jerk, -MAX_ABS_JERK, MAX_ABS_JERK),
+            _within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
+            _within(yaw_acceleration, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL),
+            _within(yaw_rate_smoothed, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE),
+        ],
+        axis=-1,
+    )
+
+
+def history_comfort(history_states: np.ndarray | None, states: np.ndarray) -> np.ndarray:
+    """NAVSIM v2 history comfort (HC), (N,) in {0, 1}: ``history_comfort_checks`` on the human past
+    followed by the (N, T, 7) simulated states.
+
+    ``PDMScorer._calculate_history_comfort`` (navsim main) samples the past human trajectory
+    (t = -1.5 .. 0 s) at 0.1 s over [start, end) and drops the last sample: the 14 states at
+    t = -1.5 .. -0.2 s (``history_states[:-2]``; the -0.1 s and 0 s states are not used), then
+    scores them and the 41 simulated states as one sequence at 0.1 s. Without a past trajectory HC
+    is 1 (as there). Yaw rate and acceleration come from each part's own headings
+    (``yaw_derivatives``), so the 0.2 s gap at the join does not enter them.
+    """
+    n = states.shape[0]
+    if history_states is None or len(history_states) <= HC_HISTORY_DROPPED:
+        return np.ones(n)
+    history = np.asarray(history_states, dtype=np.float64)
+    history_rate, history_accel = yaw_derivatives(history)
+    future_rate, future_accel = yaw_derivatives(states)
+    kept = len(history) - HC_HISTORY_DROPPED
+    padded = np.concatenate([np.broadcast_to(history[:kept], (n, kept, 7)), states], axis=1)
+    rate = np.concatenate([np.broadcast_to(history_rate[:kept], (n, kept)), future_rate], axis=1)
+    accel = np.concatenate([np.broadcast_to(history_accel[:kept], (n, kept)), future_accel], axis=1)
+    return history_comfort_checks(padded, rate, accel).all(-1).astype(np.float64)
+
+
+def comfort_signals(states: np.ndarray) -> np.ndarray:
+    """(N, T, 4) acceleration magnitude, jerk, yaw rate and yaw acceleration of NAVSIM v2's extended
+    comfort (``extract_features`` in ``pdm_comfort_metrics.py``, navsim main).
+
+    Acceleration: the rear-axle magnitude smoothed with window 8; jerk: its derivative with window 15
+    (``_extract_ego_jerk``); yaw rate and yaw acceleration: first and second derivatives of the
+    heading with window 5 and polynomial order 2 (``_extract_ego_yaw_rate`` with its defaults; the
+    yaw acceleration here keeps order 2, unlike comfort's order 3). Each rounded to 8 decimals.
+    """
+    accel = _smoothed_acceleration(np.hypot(states[..., STATE_AX], states[..., STATE_AY]), V2_ACCEL_WINDOW)
+    jerk = np.round(_derivative(accel, V2_JERK_WINDOW, 2, 1), 8)
+    heading = np.unwrap(states[..., STATE_HEADING], axis=-1)
+    yaw_rate = np.round(_derivative(heading, YAW_WINDOW, 2, 1), 8)
+    yaw_accel = np.round(_derivative(heading, YAW_WINDOW, 2, 2), 8)
+    return np.stack([accel, jerk, yaw_rate, yaw_accel], -1)
 
 
 def extended_comfort(states: np.ndarray, previous_states: np.ndarray) -> np.ndarray:
-    """NAVSIM v2 two-frame extended comfort, (N,) in {0, 1}.
+    """NAVSIM v2 two-frame extended comfort (EC), (N,) in {0, 1}.
 
-    ``previous_states`` (N or 1, T, 7) simulate the plan made ``PREVIOUS_FRAME_S`` earlier; the
-    signals (frame independent) of both plans' states over the overlapping steps are compared by the
-    RMS of their differences.
+    ``SceneAggregator._compute_two_frame_comfort`` and ``ego_is_two_frame_extended_comfort``
+    (navsim main): the simulated states of this plan without their last 0.5 s and those of the plan
+    made ``PREVIOUS_FRAME_S`` earlier without their first 0.5 s cover the same 3.5 s; the RMS over
+    those steps of the differences of their ``comfort_signals`` must stay within the four bounds.
+    ``previous_states`` is (N or 1, T, 7).
     """
     shift = int(round(PREVIOUS_FRAME_S / DT_S))
     current = comfort_signals(states[:, : states.shape[1] - shift])
@@ -299,20 +379,114 @@ def extended_comfort(states: np.ndarray, previous_states: np.ndarray) -> np.ndar
     return np.all(rms <= bounds, axis=-1).astype(np.float64)
 
 
-def _longest_run(flags: np.ndarray) -> np.ndarray:
-    """(N,) length of the longest run of True along the last axis."""
-    run = np.zeros(flags.shape[:-1], dtype=np.int64)
-    best = np.zeros_like(run)
-    for k in range(flags.shape[-1]):
-        run = np.where(flags[..., k], run + 1, 0)
-        best = np.maximum(best, run)
-    return best
+def lane_keeping(off_centre: np.ndarray, excused: np.ndarray, steps: int) -> np.ndarray:
+    """NAVSIM v2 lane keeping (LK), (N,) in {0, 1}: 0 once ``steps`` off-centre steps follow one
+    another, where excused steps (the centre in an intersection) neither count nor break the run.
+
+    ``PDMScorer._calculate_lane_keeping`` (navsim main) skips intersection steps with ``continue``:
+    its counter keeps its value through them and is reset only by a step on the centreline.
+    """
+    run = np.zeros(off_centre.shape[:-1], dtype=np.int64)
+    failed = np.zeros(off_centre.shape[:-1], dtype=bool)
+    for k in range(off_centre.shape[-1]):
+        counted = ~excused[..., k]
+        run = np.where(counted, np.where(off_centre[..., k], run + 1, 0), run)
+        failed |= run >= steps
+    return np.where(failed, 0.0, 1.0)
+
+
+def weighted_epdms(
+    config: PDMScorerConfig,
+    multiplicative: np.ndarray,
+    ep: np.ndarray,
+    ttc: np.ndarray,
+    lk: np.ndarray,
+    hc: np.ndarray,
+    ec: np.ndarray,
+) -> np.ndarray:
+    """EPDMS = multiplicative x weighted mean of EP, TTC, LK, HC and EC.
+
+    ``compute_final_scores`` (navsim main, ``run_pdm_score.py`` and ``run_pdm_score_one_stage.py``):
+    EC is injected after per-frame scoring; where it was not evaluated (NaN: no previous frame) its
+    weight is dropped, so the mean is over the other four.
+    """
+    ec = np.asarray(ec, dtype=np.float64)
+    missing = np.isnan(ec)
+    ec_weight = np.where(missing, 0.0, config.extended_comfort_weight)
+    weighted = (
+        config.progress_weight * ep
+        + config.ttc_weight * ttc
+        + config.lane_keeping_weight * lk
+        + config.history_comfort_weight * hc
+        + ec_weight * np.where(missing, 0.0, ec)
+    )
+    total = config.progress_weight + config.ttc_weight + config.lane_keeping_weight
+    total = total + config.history_comfort_weight + ec_weight
+    return multiplicative * weighted / total
 
 
 def _horizon(array: np.ndarray, start: int, steps: int) -> np.ndarray:
     """``array[:, start:start + steps]``, the last step repeated past the end of the timeline."""
     index = np.clip(np.arange(start, start + steps), 0, array.shape[1] - 1)
     return array[:, index]
+
+
+def red_light_areas(road_map: RoadMap, lights: TrafficLights) -> list[shapely.Geometry | None]:
+    """Per signal, the area that is a red-light pseudo-object while it is red (None: not on the route).
+
+    ``PDMObservation._get_traffic_light_geometries`` (navsim main) turns a red signal into the
+    polygon of the lane connector it controls, and only for connectors on the route. Our signals
+    are stop lines, so a signal is on the route when the route centreline crosses its stop line, and
+    its connector is the route corridor (the on-route lane's width) from where the route enters the
+    stop line to where it leaves the intersection (to the stop line's far edge without one).
+    """
+    route = road_map.route_line
+    widths = [lane.width for lane in road_map.lanes if lane.on_route]
+    half_width = (max(widths) if widths else EGO_WIDTH_M) / 2
+    areas: list[shapely.Geometry | None] = []
+    for stop_line in lights.stop_lines:
+        crossing = route.intersection(shapely.Polygon(stop_line))
+        if crossing.is_empty:
+            areas.append(None)
+            continue
+        along = route.project(shapely.points(shapely.get_coordinates(crossing)))
+        start, end = float(along.min()), float(along.max())
+        if road_map.intersection_area is not None:
+            inside = route.intersection(road_map.intersection_area)
+            for piece in shapely.get_parts(inside):
+                piece_along = route.project(shapely.points(shapely.get_coordinates(piece)))
+                if piece_along.size and piece_along.max() > start:
+                    end = max(end, float(piece_along.max()))
+                    break
+        corridor = shapely.ops.substring(route, start, end)
+        areas.append(corridor.buffer(half_width, cap_style="flat"))
+    return areas
+
+
+def traffic_light_compliance(
+    road_map: RoadMap, lights: TrafficLights | None, corners: np.ndarray
+) -> np.ndarray:
+    """NAVSIM v2 traffic-light compliance (TLC), (N,) in {0, 1}: 0 when the ego box (N, T, 4, 2)
+    touches the area of a red on-route signal (``red_light_areas``) at a step where it is red.
+
+    ``PDMScorer._calculate_traffic_light_compliance`` (navsim main): an ego polygon intersecting a
+    red-light pseudo-object at any of the 41 steps.
+    """
+    n, n_time = corners.shape[:2]
+    tlc = np.ones(n)
+    if lights is None or not len(lights):
+        return tlc
+    red = _horizon(lights.red, T0_INDEX, n_time)  # (L, T)
+    polygons = None
+    for signal, area in enumerate(red_light_areas(road_map, lights)):
+        red_steps = np.flatnonzero(red[signal])
+        if area is None or not len(red_steps):
+            continue
+        if polygons is None:
+            polygons = shapely.polygons(corners)  # (N, T)
+        touching = shapely.intersects(polygons[:, red_steps], area).any(-1)
+        tlc[touching] = 0.0
+    return tlc
 
 
 # ---------------------------------------------------------------------------------------------
@@ -413,7 +587,7 @@ class PDMScorer:
             lane_any += inside.any(-1)
             lane_all |= inside.all(-1)
         multiple_lanes = (lane_any > 1) & ~lane_all
-        oncoming = ~shapely.contains_xy(road_map.route_area, centers[..., 0], centers[..., 1])
+        oncoming = ~shapely.contains_xy(road_map.route_direction_area, centers[..., 0], centers[..., 1])
         if road_map.intersection_area is not None:
             in_intersection = shapely.contains_xy(
                 road_map.intersection_area, rear_axle[..., 0], rear_axle[..., 1]
@@ -481,61 +655,85 @@ class PDMScorer:
             return p[hit], t[hit], a[hit]
 
         steps = np.arange(n_time)
-        # tracks already in collision at t = 0 (NAVSIM observation.collided_track_ids)
-        p0, _, a0 = overlaps(centers[:1, :1], steps[:1])
+        cfg = self.config
+        stride = max(n_agents, 1)
+
+        def no_collision(pairs, stopped_track: np.ndarray):
+            """NC (N,) and the at-fault (proposal, agent) pairs of intersecting (p, t, a) triples.
+
+            nuPlan's ``get_collision_type``: at fault for a stopped track, or an active front hit, or
+            a lateral hit while in multiple lanes / off the drivable area; the ego standing, or a
+            track behind it, is not at fault and puts the track on the proposal's ignore list.
+            ``stopped_track`` is indexed like the triples.
+            """
+            p, t, a = pairs
+            stopped_ego = speed[p, t] <= STOPPED_EGO_SPEED
+            angle = _relative_angle_deg(rear_axle[p, t], heading[p, t], a_poses[proposal(p), a, t, :2])
+            behind = angle > BEHIND_DEG
+            front_edge = corners[p, t][:, [0, 3]]
+            front = convex_overlap(front_edge, a_corners[proposal(p), a, t])
+            at_fault = ~stopped_ego & (stopped_track | (~behind & (front | risky_area[p, t])))
+            pair = p * stride + a
+            first_clear = _first_key(t[~at_fault].astype(float), pair[~at_fault], n * stride)
+            counted = at_fault & (t < first_clear[pair])
+            score = np.ones(n)
+            np.minimum.at(score, p[counted], np.where(a_static[a[counted]], 0.5, 0.0))
+            return score, p[counted], a[counted]
+
+        def time_to_collision(candidates, ignored: np.ndarray, last_step: int):
+            """TTC (N,) and the violating (proposal * stride + agent) groups.
+
+            ``candidates[i]``: the (p, t, a) triples of the ego box moved by ``TTC_STEPS[i]`` steps
+            at constant velocity against the agents that many steps later; ``ignored`` (A,) tracks
+            are skipped; ego steps after ``last_step`` are not evaluated.
+            """
+            keys, groups, danger = [], [], []
+            for step_index, (delta, (p, t, a)) in enumerate(zip(TTC_STEPS, candidates, strict=True)):
+                keep = ~ignored[a] & (speed[p, t] >= TTC_STOPPED_SPEED) & (t <= last_step)
+                p, t, a = p[keep], t[keep], a[keep]
+                angle = _relative_angle_deg(
+                    rear_axle[p, t], heading[p, t], a_poses[proposal(p), a, t + delta, :2]
+                )
+                dangerous = (angle < AHEAD_DEG) | (
+                    (risky_area[p, t] | in_intersection[p, t]) & (angle <= BEHIND_DEG)
+                )
+                keys.append(t * len(TTC_STEPS) + step_index)
+                groups.append(p * stride + a)
+                danger.append(dangerous)
+            keys_all = np.concatenate(keys).astype(float)
+            groups_all = np.concatenate(groups)
+            danger_all = np.concatenate(danger)
+            first_safe = _first_key(keys_all[~danger_all], groups_all[~danger_all], n * stride)
+            hit = danger_all & (keys_all < first_safe[groups_all])
+            score = np.ones(n)
+            score[groups_all[hit] // stride] = 0.0
+            return score, groups_all[hit]
+
+        # ---- NC (v1: tracks already in collision at t = 0 are ignored, the track's speed is read at
+        # the collision step, see the module docstring)
+        # tracks already in collision at t = 0
+        _, _, a0 = overlaps(centers[:1, :1], steps[:1])
         initially_collided = np.zeros(n_agents, dtype=bool)
         initially_collided[a0] = True
-
-        # ---- NC
-        p, t, a = overlaps(centers, steps)
-        keep = ~initially_collided[a]
-        p, t, a = p[keep], t[keep], a[keep]
-        stopped_ego = speed[p, t] <= STOPPED_EGO_SPEED
-        stopped_track = a_static[a] | (a_speed[proposal(p), a, t] <= STOPPED_TRACK_SPEED)
-        angle = _relative_angle_deg(rear_axle[p, t], heading[p, t], a_poses[proposal(p), a, t, :2])
-        behind = angle > BEHIND_DEG
-        front_edge = corners[p, t][:, [0, 3]]
-        front = convex_overlap(front_edge, a_corners[proposal(p), a, t])
-        at_fault = ~stopped_ego & (stopped_track | (~behind & (front | risky_area[p, t])))
-        pair = p * max(n_agents, 1) + a
-        first_clear = _first_key(t[~at_fault].astype(float), pair[~at_fault], n * max(n_agents, 1))
-        counted = at_fault & (t < first_clear[pair])
-        nc = np.ones(n)
-        np.minimum.at(nc, p[counted], np.where(a_static[a[counted]], 0.5, 0.0))
+        nc_pairs = overlaps(centers, steps)
+        keep = ~initially_collided[nc_pairs[2]]
+        p, t, a = (x[keep] for x in nc_pairs)
+        stopped_at_step = a_static[a] | (a_speed[proposal(p), a, t] <= STOPPED_TRACK_SPEED)
+        nc, fault_p, fault_a = no_collision((p, t, a), stopped_at_step)
         offenders: list[set[int]] = [set() for _ in range(n)]
-        for pi, ai in zip(p[counted], a[counted], strict=True):
+        for pi, ai in zip(fault_p, fault_a, strict=True):
             offenders[pi].add(int(ai))
 
-        # ---- DAC, DDC
+        # ---- DAC, DDC (v1 oncoming: the centre outside every lane of the route's roadblocks)
         dac = np.where(non_drivable.any(-1), 0.0, 1.0)
         ddc = self._driving_direction(centers, oncoming)
 
-        # ---- TTC
-        ttc = np.ones(n)
-        keys, groups, danger = [], [], []
+        # ---- TTC (v1: all 41 steps, tracks in collision at t = 0 ignored)
         direction = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]
-        for step_index, delta in enumerate(TTC_STEPS):
-            moved_centers = centers + direction * delta * DT_S
-            p, t, a = overlaps(moved_centers, steps + delta)
-            keep = ~initially_collided[a] & (speed[p, t] >= TTC_STOPPED_SPEED)
-            p, t, a = p[keep], t[keep], a[keep]
-            angle = _relative_angle_deg(
-                rear_axle[p, t], heading[p, t], a_poses[proposal(p), a, t + delta, :2]
-            )
-            dangerous = (angle < AHEAD_DEG) | (
-                (risky_area[p, t] | in_intersection[p, t]) & (angle <= BEHIND_DEG)
-            )
-            keys.append(t * len(TTC_STEPS) + step_index)
-            groups.append(p * max(n_agents, 1) + a)
-            danger.append(dangerous)
-        keys_all = np.concatenate(keys).astype(float)
-        groups_all = np.concatenate(groups)
-        danger_all = np.concatenate(danger)
-        first_safe = _first_key(keys_all[~danger_all], groups_all[~danger_all], n * max(n_agents, 1))
-        ttc_hit = danger_all & (keys_all < first_safe[groups_all])
-        ttc[groups_all[ttc_hit] // max(n_agents, 1)] = 0.0
-        for g in groups_all[ttc_hit]:
-            offenders[g // max(n_agents, 1)].add(int(g % max(n_agents, 1)))
+        ttc_candidates = [overlaps(centers + direction * delta * DT_S, steps + delta) for delta in TTC_STEPS]
+        ttc, ttc_groups = time_to_collision(ttc_candidates, initially_collided, n_time - 1)
+        for g in ttc_groups:
+            offenders[g // stride].add(int(g % stride))
 
         # ---- Progress along the route centreline (box centre, start to end)
         located = road_map.route_progress(np.concatenate([centers[:, 0], centers[:, -1]]))
@@ -544,7 +742,6 @@ class PDMScorer:
         comfort = comfort_checks(states).all(-1).astype(np.float64)
 
         # ---- aggregate (PDMScorer._aggregate_scores)
-        cfg = self.config
         multiplicative = nc * dac
         masked = progress * multiplicative
         normaliser = np.full(n, masked.max()) if joint else np.maximum(masked, context.reference_progress)
@@ -563,8 +760,20 @@ class PDMScorer:
         pdms = multiplicative * weighted
         result = PDMResult(nc, dac, ddc, ttc, comfort, ep, pdms, progress, masked, states, offenders)
         if cfg.extended_metrics:
+            # NAVSIM v2 (navsim main): the observation's collided_track_ids start empty (PDMObservation.
+            # update_detections_tracks), so tracks overlapping the ego at t = 0 are scored; a track is
+            # "stopped" by its speed at its first observation (observation.unique_objects keeps each
+            # token's first tracked object); TTC evaluates ego steps 0 .. 40 - 9 only
+            # (n_proposal_steps_to_evaluate in PDMScorer._calculate_ttc).
+            first_seen = np.argmax(a_valid, axis=1) if n_agents else np.zeros(0, dtype=np.int64)
+            first_speed = a_speed[:, np.arange(n_agents), first_seen]  # (P, A)
+            p, t, a = nc_pairs
+            stopped_first = a_static[a] | (first_speed[proposal(p), a] <= STOPPED_TRACK_SPEED)
+            nc_v2, _, _ = no_collision(nc_pairs, stopped_first)
+            nobody = np.zeros(n_agents, dtype=bool)
+            ttc_v2, _ = time_to_collision(ttc_candidates, nobody, n_time - 1 - int(TTC_STEPS[-1]))
             result.extended = self._extended_metrics(
-                result, context, centers, corners, comfort, joint, previous_states
+                result, context, centers, corners, nc_v2, ttc_v2, joint, previous_states
             )
         return result
 
@@ -574,7 +783,8 @@ class PDMScorer:
         context: ScorerContext,
         centers: np.ndarray,
         corners: np.ndarray,
-        comfort: np.ndarray,
+        nc: np.ndarray,
+        ttc: np.ndarray,
         joint: bool,
         previous_states: np.ndarray | None,
     ) -> ExtendedMetrics:
@@ -590,82 +800,64 @@ class PDMScorer:
         # DDC v2: oncoming = outside the route's roadblocks, intersections ignored
         oncoming = ~shapely.contains_xy(road_map.route_direction_area, cx, cy) & ~center_in_intersection
         metrics = {
-            "nc": result.nc.copy(),
+            "nc": nc,
             "dac": result.dac.copy(),
             "ddc": self._driving_direction(centers, oncoming),
-            "ttc": result.ttc.copy(),
+            "tlc": traffic_light_compliance(road_map, context.traffic_lights, corners),
+            "ttc": ttc,
         }
-        # TLC: the ego box on a red signal's stop line
-        tlc = np.ones(n)
-        lights = context.traffic_lights
-        if lights is not None and len(lights):
-            red = _horizon(lights.red, T0_INDEX, n_time)  # (L, T)
-            line_center = lights.stop_lines.mean(1)  # (L, 2)
-            line_radius = np.linalg.norm(lights.stop_lines - line_center[:, None], axis=-1).max(1)
-            reach = np.hypot(EGO_LENGTH_M, EGO_WIDTH_M) / 2 + line_radius + 1e-6
-            gap = np.linalg.norm(centers[:, :, None] - line_center[None, None], axis=-1)  # (N, T, L)
-            p, t, line = np.nonzero((gap <= reach[None, None]) & red.T[None])
-            touching = convex_overlap(corners[p, t], lights.stop_lines[line])
-            tlc[p[touching]] = 0.0
-        metrics["tlc"] = tlc
-        # LK: off the centreline by more than the limit for the whole horizon window, outside intersections
+        # LK: the centre more than the limit off the centreline for 20 counted steps in a row
         deviation = road_map.route_distance(centers.reshape(-1, 2)).reshape(n, n_time)
-        off_lane = (deviation > cfg.lane_keeping_deviation_m) & ~center_in_intersection
-        window = int(round(cfg.lane_keeping_horizon_s / DT_S))
-        metrics["lk"] = np.where(_longest_run(off_lane) >= window, 0.0, 1.0)
-        # HC: comfort over the human past followed by the simulated future
-        if context.history_states is not None:
-            history = np.broadcast_to(context.history_states[:-1], (n, *context.history_states[:-1].shape))
-            full = np.concatenate([history, result.states], axis=1)
-            metrics["hc"] = comfort_checks(full).all(-1).astype(np.float64)
-        else:
-            metrics["hc"] = comfort.copy()
-        filtered: list[str] = []
-        if cfg.human_penalty_filter and context.human_trajectory is not None:
-            human = self.score(context.human_trajectory, replace(context, human_trajectory=None))
-            human_row = human.extended.row(0)
-            for name in HUMAN_FILTERED_METRICS:
-                if human_row[name] == 0.0:
-                    metrics[name] = np.ones(n)
-                    filtered.append(name)
-        ec = np.ones(n) if previous_states is None else extended_comfort(result.states, previous_states)
+        off_lane = deviation > cfg.lane_keeping_deviation_m
+        window = int(np.ceil(cfg.lane_keeping_horizon_s / DT_S))
+        metrics["lk"] = lane_keeping(off_lane, center_in_intersection, window)
+        metrics["hc"] = history_comfort(context.history_states, result.states)
+        # EP v2 (PDMScorer._aggregate_pdm_scores): raw progress over the best progress masked by the
+        # multiplicative metrics, computed before the human filter touches them
         multiplicative = metrics["nc"] * metrics["dac"] * metrics["ddc"] * metrics["tlc"]
-        # EP v2: raw progress over the best multiplicative-masked progress
         raw = result.progress
         masked = raw * multiplicative
         normaliser = np.full(n, masked.max()) if joint else np.maximum(masked, context.reference_progress)
-        ep = np.where(
+        metrics["ep"] = np.where(
             normaliser > cfg.progress_distance_threshold_m,
             np.clip(raw / np.maximum(normaliser, 1e-9), 0.0, 1.0),
             1.0,
         )
-        weights = np.array(
-            [
-                cfg.progress_weight,
-                cfg.ttc_weight,
-                cfg.lane_keeping_weight,
-                cfg.history_comfort_weight,
-                cfg.extended_comfort_weight,
-            ]
+        filtered: list[str] = []
+        if cfg.human_penalty_filter and context.human_trajectory is not None:
+            # pdm_score (navsim main): the human is simulated and scored on its own, without its past
+            # trajectory (so HC is 1) and without a previous frame (EC is not a column yet)
+            human_context = replace(
+                context,
+                human_trajectory=None,
+                history_states=None,
+                previous_velocity=None,
+                reference_progress=0.0,
+            )
+            human_row = self.score(context.human_trajectory, human_context).extended.row(0)
+            for name in HUMAN_FILTERED_METRICS:
+                if human_row[name] == 0.0:
+                    metrics[name] = np.ones(n)
+                    filtered.append(name)
+        if previous_states is None:
+            ec = np.full(n, np.nan)
+        else:
+            ec = extended_comfort(result.states, previous_states)
+        multiplicative = metrics["nc"] * metrics["dac"] * metrics["ddc"] * metrics["tlc"]
+        epdms = weighted_epdms(
+            cfg, multiplicative, metrics["ep"], metrics["ttc"], metrics["lk"], metrics["hc"], ec
         )
-        weighted = (
-            weights[0] * ep
-            + weights[1] * metrics["ttc"]
-            + weights[2] * metrics["lk"]
-            + weights[3] * metrics["hc"]
-            + weights[4] * ec
-        ) / weights.sum()
         return ExtendedMetrics(
             nc=metrics["nc"],
             dac=metrics["dac"],
             ddc=metrics["ddc"],
             tlc=metrics["tlc"],
-            ep=ep,
+            ep=metrics["ep"],
             ttc=metrics["ttc"],
             lk=metrics["lk"],
             hc=metrics["hc"],
             ec=ec,
-            epdms=multiplicative * weighted,
+            epdms=epdms,
             filtered=tuple(filtered),
         )
 
@@ -695,6 +887,8 @@ __all__ = [
     "EPDMS_CONFIG",
     "EPDMS_METRIC_NAMES",
     "METRIC_NAMES",
+    "NAVSIM_V1_VERSION",
+    "NAVSIM_VERSION",
     "NUM_STATES",
     "REACTIVE_EPDMS_CONFIG",
     "REAR_AXLE_TO_CENTER_M",
@@ -715,6 +909,11 @@ __all__ = [
     "comfort_signals",
     "ego_boxes",
     "extended_comfort",
+    "history_comfort",
+    "lane_keeping",
     "poses_to_states",
+    "red_light_areas",
+    "traffic_light_compliance",
     "trajectories_to_states",
+    "weighted_epdms",
 ]

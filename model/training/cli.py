@@ -316,7 +316,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms
+    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms, navsim_version
     from model.evaluation.runner import TABLE_COLUMNS, evaluate
     from model.training.evaluate_plan import (
         evaluate_model,
@@ -376,6 +376,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     out = {
         "split": args.split,
         "metric": args.metric,
+        "navsim_version": navsim_version(args.metric),
         "traffic": traffic,
         "stages": stages,
         "samples": len(samples),

@@ -62,7 +62,11 @@ def test_v1_scores_are_unchanged_and_a_clean_drive_scores_one():
     v1 = PDMScorer().score(plan, context())
     v2 = SCORER.score(plan, context())
     assert v2.row(0) == v1.row(0) and v1.extended is None
-    assert v2.epdms_row(0) == pytest.approx({k: 1.0 for k in v2.epdms_row(0)})
+    # Without a previous plan EC is not evaluated (NaN) and drops out of the weighted mean.
+    row = v2.epdms_row(0)
+    assert np.isnan(row.pop("ec")) and row == pytest.approx({k: 1.0 for k in row})
+    both = SCORER.score(plan, context(previous_velocity=np.array([10.0, 0.0])), previous_trajectories=plan)
+    assert both.epdms_row(0) == pytest.approx({k: 1.0 for k in both.epdms_row(0)})
     with pytest.raises(ValueError, match="extended_metrics"):
         v1.epdms_row(0)
 
@@ -93,8 +97,9 @@ def test_three_metres_in_the_oncoming_lane_within_one_second_halves_ddc():
     ext = result.extended
     assert ext.ddc[0] == 0.5
     # The centre is 3 m from the centreline throughout (LK 0); progress 3 m < 5 m gives EP 1.
-    assert (ext.lk[0], ext.ep[0], ext.ttc[0], ext.hc[0], ext.ec[0]) == (0.0, 1.0, 1.0, 1.0, 1.0)
-    assert ext.epdms[0] == pytest.approx(0.5 * (5 + 5 + 0 + 2 + 2) / 16)
+    # No previous plan: EC is not evaluated and the weights are 5 + 5 + 2 + 2 = 14.
+    assert (ext.lk[0], ext.ep[0], ext.ttc[0], ext.hc[0]) == (0.0, 1.0, 1.0, 1.0) and np.isnan(ext.ec[0])
+    assert ext.epdms[0] == pytest.approx(0.5 * (5 + 5 + 0 + 2) / 14)
     slow = SCORER.score_states(hand_states(np.minimum(1.5 * T, 1.5), np.full(41, 3.0)), context(road))
     fast = SCORER.score_states(hand_states(6.5 * T, np.full(41, 3.0)), context(road))
     assert slow.extended.ddc[0] == 1.0 and fast.extended.ddc[0] == 0.0
@@ -113,7 +118,7 @@ def test_two_and_a_half_seconds_off_the_centreline_fail_lane_keeping():
     x = 10.0 * T
     long = SCORER.score_states(hand_states(x, off_centre(5, 25)), context())  # 2.5 s at 0.7 m
     assert long.extended.lk[0] == 0.0
-    assert long.extended.epdms[0] == pytest.approx((5 + 5 + 0 + 2 + 2) / 16)
+    assert long.extended.epdms[0] == pytest.approx((5 + 5 + 0 + 2) / 14)
     assert SCORER.score_states(hand_states(x, off_centre(5, 20)), context()).extended.lk[0] == 0.0  # 2.0 s
     assert SCORER.score_states(hand_states(x, off_centre(5, 19)), context()).extended.lk[0] == 1.0
     assert SCORER.score_states(hand_states(x, off_centre(5, 25, 0.45)), context()).extended.lk[0] == 1.0
@@ -156,16 +161,17 @@ def swerving_history() -> np.ndarray:
     return states
 
 
-def test_a_human_history_that_fails_comfort_is_filtered():
-    # The logged swerve (yaw rate 1.2 rad/s > 0.95) fails history comfort for ANY plan, the human's
-    # included: with the penalty filter HC is 1; without it HC is 0 and EPDMS 14/16.
+def test_history_comfort_is_never_filtered_by_the_human():
+    # The logged swerve (yaw rate 1.2 rad/s > 0.95 until t = -1 s) fails history comfort for ANY
+    # plan. NAVSIM scores the human for its penalty filter without its past trajectory (HC 1 there),
+    # so HC is never filtered: with or without the filter HC is 0 and EPDMS (5 + 5 + 2 + 0) / 14
+    # (no previous plan: EC not evaluated). (The filter used to set HC to 1 here.)
     plan, human = constant_speed_plan(10.0), constant_speed_plan(10.0)
     ctx = context(history_states=swerving_history(), human_trajectory=human)
     filtered = SCORER.score(plan, ctx).extended
-    assert filtered.hc[0] == 1.0 and filtered.filtered == ("hc",) and filtered.epdms[0] == 1.0
+    assert filtered.hc[0] == 0.0 and filtered.filtered == () and filtered.epdms[0] == pytest.approx(12 / 14)
     unfiltered = PDMScorer(replace(EPDMS_CONFIG, human_penalty_filter=False)).score(plan, ctx).extended
-    assert unfiltered.hc[0] == 0.0 and unfiltered.epdms[0] == pytest.approx(14 / 16)
-    assert SCORER.score(plan, replace(ctx, human_trajectory=None)).extended.hc[0] == 0.0
+    assert unfiltered.hc[0] == 0.0 and unfiltered.epdms[0] == pytest.approx(12 / 14)
     smooth = swerving_history()
     smooth[:, STATE_HEADING] = 0.0
     assert SCORER.score(plan, replace(ctx, history_states=smooth)).extended.hc[0] == 1.0
@@ -174,6 +180,9 @@ def test_a_human_history_that_fails_comfort_is_filtered():
     stopping = np.stack([10.0 * t - 1.25 * t**2, np.zeros(8), np.zeros(8)], -1)
     red = SCORER.score(plan, context(traffic_lights=lights(), human_trajectory=stopping)).extended
     assert red.tlc[0] == 0.0 and red.filtered == ()
+    # One the human fails is: the human runs the red light too, so TLC is 1 for every proposal.
+    ran = SCORER.score(plan, context(traffic_lights=lights(), human_trajectory=human)).extended
+    assert ran.tlc[0] == 1.0 and ran.filtered == ("tlc",)
 
 
 def test_v2_progress_uses_raw_progress_over_the_best_compliant_one():

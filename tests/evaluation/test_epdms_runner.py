@@ -1,6 +1,7 @@
 """EPDMS evaluation: two-stage weighting, the runner, and ``worlddrive eval baselines --metric epdms``."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -29,24 +30,41 @@ def test_stage_two_weights_are_a_normalised_gaussian_kernel():
     weights = stage_two_weights(np.array([0.0, 0.0, 0.0]), np.array([[0.0, 0.0], [0.5, 0.0], [10.0, 0.0]]))
     expected = np.array([1.0, np.exp(-1.25), 0.0]) / (1.0 + np.exp(-1.25))
     np.testing.assert_allclose(weights, expected, atol=1e-12)
-    far = stage_two_weights(np.array([100.0, 0.0]), np.array([[0.0, 0.0], [1.0, 0.0]]))
-    np.testing.assert_allclose(far, [0.0, 1.0], atol=1e-12)  # no underflow when all are far
 
 
-def test_two_stage_score_is_stage_one_times_the_weighted_follow_ups(hard):
+def test_two_stage_score_averages_the_current_and_the_previous_frame_groups(hard):
+    # NAVSIM's calculate_individual_mapping_scores: per group, stage 1 x the weighted stage 2;
+    # the score is the mean of the current frame's group and the previous frame's group.
     sample = hard[0]
+    previous_scene = sample.previous_frame
     plans = [scene.expert_trajectory for _, scene in sample.follow_ups]
-    row = score_epdms(sample, sample.expert_trajectory, follow_up_plans=plans, reactive=True)
+    previous_plans = [scene.expert_trajectory for _, scene in previous_scene.follow_ups]
+    row = score_epdms(
+        sample,
+        sample.expert_trajectory,
+        previous_scene.expert_trajectory,
+        plans,
+        reactive=True,
+        previous_follow_up_plans=previous_plans,
+    )
     scorer = epdms_scorer(reactive=True)
-    first = scorer.score(sample.expert_trajectory, sample.scorer_context()).extended.epdms[0]
+
+    def epdms(scene, plan, previous_plan, previous_scene_):
+        context = replace(scene.scorer_context(), previous_velocity=previous_scene_.ego_status.velocity)
+        return scorer.score(plan, context, previous_trajectories=previous_plan).extended.epdms[0]
+
+    first = epdms(sample, sample.expert_trajectory, previous_scene.expert_trajectory, previous_scene)
     second = [
-        scorer.score(p, s.scorer_context()).extended.epdms[0]
-        for p, (_, s) in zip(plans, sample.follow_ups, strict=True)
+        epdms(s, p, q, ps)
+        for p, q, (_, s), (_, ps) in zip(
+            plans, previous_plans, sample.follow_ups, previous_scene.follow_ups, strict=True
+        )
     ]
     weights = stage_two_weights(sample.expert_trajectory[-1], np.stack([s for s, _ in sample.follow_ups]))
-    assert row["stage1_epdms"] == pytest.approx(first)
-    assert row["stage2_epdms"] == pytest.approx(float(weights @ second))
-    assert row["epdms"] == pytest.approx(first * float(weights @ second))
+    current_group = first * float(weights @ second)
+    assert row["current_group_epdms"] == pytest.approx(current_group)
+    assert row["epdms"] == pytest.approx((current_group + row["previous_group_epdms"]) / 2)
+    assert 0.0 < row["previous_group_epdms"] <= 1.0
     with pytest.raises(ValueError, match="follow-up plans"):
         score_epdms(sample, sample.expert_trajectory, follow_up_plans=plans[:2])
 

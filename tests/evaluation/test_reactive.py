@@ -57,7 +57,9 @@ def test_an_oncoming_car_brakes_for_the_ego_in_its_lane_only_with_reactive_traff
     # oncoming car (box centre x = 45 m at t = 0, 10 m/s towards the ego). Log replay: its front
     # (42.75 - 10 t) meets the ego's front bumper (4.049 + 0.5 t) at t = 3.69 s < 4 s, an at-fault
     # frontal collision: NC 0 and EPDMS 0. Reactive: it brakes for the ego in its lane and stops
-    # short: NC 1, TTC 1; LK 0 (3.5 m off the route), DDC 1 (0.55 m per 1 s window), EPDMS 14/16.
+    # short: NC 1, TTC 1; LK 0 (3.5 m off the route), DDC 1 (0.55 m per 1 s window). No previous
+    # plan: EC is not evaluated and its weight drops out (NAVSIM's compute_final_scores), so
+    # EPDMS = (5 EP + 5 TTC + 2 LK + 2 HC) / 14 = 12/14.
     road = two_way_road()
     lanes = {lane.lane_id: lane.centerline for lane in road.lanes}  # main_b0: s = 200 - x
     agent = moving_agent((45.0, 3.5), (-10.0, 0.0))
@@ -77,4 +79,4 @@ def test_an_oncoming_car_brakes_for_the_ego_in_its_lane_only_with_reactive_traff
         0,
         1,
     )
-    assert reactive.extended.epdms[0] == 14 / 16
+    assert reactive.extended.epdms[0] == 12 / 14

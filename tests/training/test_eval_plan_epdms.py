@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,9 @@ def test_eval_plan_epdms_json_reports_the_model_beside_the_baselines(tmp_path, c
     assert out["served_row"] == "worlddrive: rewarder top-5"
     assert {"expert", "constant_velocity", "vocabulary_oracle"} <= set(rows)
     for row in rows.values():
-        assert set(row) >= EPDMS_KEYS and all(0.0 <= row[key] <= 1.0 for key in EPDMS_KEYS)
+        assert set(row) >= EPDMS_KEYS and all(0.0 <= row[key] <= 1.0 for key in EPDMS_KEYS - {"ec"})
+        # EC is not evaluated (NaN) only for the oracle: no scene to plan in at the previous frame
+        assert 0.0 <= row["ec"] <= 1.0 or (row["planner"] == "vocabulary_oracle" and math.isnan(row["ec"]))
     assert rows["expert"]["epdms"] > 0.9
     for name in ("worlddrive: planner", "worlddrive: rewarder top-5"):
         model = rows[name]
@@ -66,7 +69,9 @@ def test_eval_plan_epdms_json_reports_the_model_beside_the_baselines(tmp_path, c
     assert (out["split"], out["traffic"], out["stages"]) == ("hard", "reactive", 2)
     for row in out["rows"]:
         assert EPDMS_KEYS | {"stage1_epdms", "stage2_epdms"} <= set(row)
-        assert abs(row["epdms"] - row["stage1_epdms"] * row["stage2_epdms"]) < 1e-9
+        # NAVSIM's two-stage score: the mean of the current and the previous frame's groups
+        groups = (row["current_group_epdms"] + row["previous_group_epdms"]) / 2
+        assert abs(row["epdms"] - groups) < 1e-9
 
     # pdms cannot be scored with reactive traffic; the default split has no follow-ups
     assert main(["eval", "plan", "--traffic", "reactive", "--samples", "1", *common]) == 2
