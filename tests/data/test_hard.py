@@ -6,7 +6,7 @@ import pytest
 from model.data.agents import T0_INDEX
 from model.data.camera import SceneCamera
 from model.data.generate import make_sample, split_seed
-from model.data.geometry import to_global
+from model.data.geometry import poses_to_local, to_global
 from model.data.hard import STAGE_TWO_OFFSET_STEPS, STAGE_TWO_OFFSETS_M
 from model.data.traffic_lights import LAMP_COLORS, RED
 from model.evaluation.baselines import ConstantVelocityPlanner
@@ -79,3 +79,53 @@ def test_previous_frame_view_is_the_log_half_a_second_earlier():
     assert previous.ego_status.velocity[0] == pytest.approx(sample.ego_status.velocity[0], abs=1.0)
     with pytest.raises(ValueError, match="history"):
         previous.camera.frames((0.5,), None, 32, 64)
+
+
+def _box_overlaps_an_agent(scene) -> bool:
+    """Whether the ego box of ``scene`` at t = 0 intersects an agent's box then."""
+    from model.data.geometry import box_corners, convex_overlap
+    from model.evaluation.pdm import ego_boxes, poses_to_states
+
+    corners, _ = ego_boxes(poses_to_states(scene.ego_poses)[T0_INDEX])
+    poses = scene.agents.poses[:, T0_INDEX]
+    boxes = box_corners(poses[:, :2], poses[:, 2], scene.agents.sizes[:, 0], scene.agents.sizes[:, 1])
+    return bool(convex_overlap(corners[None], boxes).any()) if len(boxes) else False
+
+
+def test_no_follow_up_starts_overlapping_an_agent():
+    # Hard sample 11: 3 m ahead of the expert's 4 s pose the ego box would start inside the car the
+    # expert queues behind (NAVSIM would score a collision at t = 0), so that follow-up, and its
+    # 3.5 s partner, are not generated; the other four are.
+    sample = make_sample("hard", 11)
+    end = sample.expert_trajectory[-1]
+    offsets = [
+        tuple(np.round(to_global(start[:2] - end[:2], np.array([0.0, 0.0, -end[2]])), 6))
+        for start, _ in sample.follow_ups
+    ]
+    assert offsets == [(0.0, 0.0), (0.0, 1.0), (0.0, -1.0), (-3.0, 0.0)]
+    assert len(sample.previous_frame.follow_ups) == 4
+    for scene in [sample, sample.previous_frame] + [
+        f for s in (sample, sample.previous_frame) for _, f in s.follow_ups
+    ]:
+        assert not _box_overlaps_an_agent(scene)
+
+
+def test_the_previous_frame_is_the_same_scene_half_a_second_earlier(red_sample):
+    # NAVSIM's two-stage mapping scores the previous frame (t = -0.5 s) as a scene of its own, with
+    # follow-ups 4 s after it (3.5 s after the current frame) paired with the current ones.
+    previous = red_sample.previous_frame
+    assert previous.token == "hard-0000000@-0.5s" and not previous.synthetic
+    np.testing.assert_allclose(previous.expert_trajectory, red_sample.previous_expert_trajectory(), atol=1e-9)
+    origin = red_sample.ego_poses[T0_INDEX - 5]
+    np.testing.assert_allclose(
+        previous.ego_poses[5:], poses_to_local(red_sample.ego_poses[:-5], origin), atol=1e-9
+    )
+    assert previous.previous_frame is None and len(previous.follow_ups) == len(red_sample.follow_ups)
+    np.testing.assert_array_equal(
+        previous.traffic_lights.states[:, T0_INDEX], red_sample.traffic_lights.states[:, T0_INDEX - 5]
+    )
+    end = previous.expert_trajectory[-1]
+    for (start, scene), (along, left) in zip(previous.follow_ups, STAGE_TWO_OFFSETS_M, strict=True):
+        offset = to_global(np.array([along, left]), np.array([0.0, 0.0, end[2]]))
+        np.testing.assert_allclose(start[:2], end[:2] + offset, atol=1e-6)
+        assert scene.synthetic and scene.previous_frame is None

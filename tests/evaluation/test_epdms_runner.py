@@ -10,6 +10,7 @@ from model.data.generate import make_sample
 from model.evaluation.baselines import ConstantVelocityPlanner, ExpertPlanner, StandStillPlanner
 from model.evaluation.epdms import (
     EPDMS_COLUMNS,
+    NAVSIM_VERSION,
     BatchPlanner,
     epdms_scorer,
     evaluate_epdms,
@@ -101,6 +102,7 @@ def test_eval_baselines_cli_epdms_json(tmp_path, capsys):
     assert main(["eval", "baselines", "--split", "hard", "--metric", "epdms", "--samples", "1", *common]) == 0
     out = json.loads(capsys.readouterr().out)
     assert (out["split"], out["metric"], out["traffic"], out["stages"]) == ("hard", "epdms", "reactive", 2)
+    assert out["navsim_version"] == NAVSIM_VERSION and "0a380a9" in NAVSIM_VERSION
     metrics = out["planners"]["expert"]["metrics"]
     assert {key for key, _ in EPDMS_COLUMNS} <= set(metrics) and metrics["epdms"] > 0.9
     assert main(["eval", "baselines", "--metric", "epdms", "--samples", "2", *common]) == 0
