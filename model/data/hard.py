@@ -10,7 +10,10 @@ throughout; the cross road is the complement, with 3 s of yellow before it turns
 for a non-green signal when they still can (an IDM obstacle at the stop line), cross traffic drives
 on its green, and the expert stops for red. Samples carry ``ReactiveTraffic`` (for scoring with
 ``REACTIVE_EPDMS_CONFIG``) and, for NAVSIM's two-stage pseudo-simulation, follow-up scenes that start
-at 4 s near the expert's endpoint (offsets ``STAGE_TWO_OFFSETS_M``), with the world simulated on.
+at 4 s near the expert's endpoint (offsets ``STAGE_TWO_OFFSETS_M``), with the world simulated on,
+and their previous frame: the same scene 0.5 s earlier (``DrivingSample.previous_frame``, scored as
+a scene of its own) with follow-ups at 3.5 s paired with the 4 s ones. A follow-up pair whose ego
+would start overlapping an agent is not generated.
 """
 
 from __future__ import annotations

@@ -1,55 +1,49 @@
 """The NAVSIM v1 PDM score (PDMS) and v2 extended score (EPDMS), vectorised over candidate trajectories.
 
-Follows ``navsim/planning/simulation/planner/pdm_planner/scoring/pdm_scorer.py`` and
-``pdm_comfort_metrics.py`` (NAVSIM v1.1):
+v1 follows ``pdm_scorer.py`` and ``pdm_comfort_metrics.py`` of NAVSIM v1.1 (``NAVSIM_V1_VERSION``):
 
 * PDMS = NC x DAC x (5 EP + 5 TTC + 2 C) / 12 (DDC computed, weight 0);
-* ego box: nuPlan's Chrysler Pacifica (length 5.176 m, width 2.297 m, rear axle 1.461 m behind the
-  box centre); poses are rear-axle poses;
+* ego box: nuPlan's Chrysler Pacifica (``model.evaluation.ego``); poses are rear-axle poses;
 * NC: at-fault collisions (active front, stopped track, or lateral while in multiple lanes / off
   the drivable area) score 0 for vehicles and 0.5 for static objects; non-at-fault collisions
-  (stopped ego, active rear, lateral in a single lane) put the track on the proposal's ignore list;
+  (stopped ego, active rear, lateral in a single lane) put the track on the proposal's ignore list.
+  Tracks overlapping the ego at t = 0 are ignored and a track's speed is read at the collision
+  step (NAVSIM reads neither so; kept for v1, whose numbers are pinned);
 * DAC: 0 if any ego corner leaves the drivable area at any of the 41 steps;
+* DDC (weight 0): travel with the centre outside every lane of the route's roadblocks over 1 s;
 * TTC: the ego box moved at constant speed along its heading by 0, 0.3, 0.6, 0.9 s, checked
   against agents at that future step; 0 for a hit with an agent ahead (within 30 degrees) or, when
   the ego is in multiple lanes, off-road or in an intersection, any agent not behind (150 degrees);
 * EP: route progress of the box centre, masked by NC x DAC, divided by the larger of itself and the
   PDM-Closed reference's masked progress when that exceeds 5 m; else 1 (0 when NC x DAC = 0);
-* Comfort: NAVSIM's Savitzky-Golay filters and bounds, including its window lengths.
+* Comfort: v1.1's Savitzky-Golay filters and bounds, including its window lengths.
 
-How 8 poses become 41 states (NAVSIM tracks an interpolated plan with an LQR controller and a
-kinematic bicycle model; we have no tracker): the current pose (0, 0, 0) is prepended to the 8 poses
-at t = 0, 0.5 .. 4 s; x(t) and y(t) are cubic splines whose derivative at t = 0 is clamped to the
-ego's current velocity (not-a-knot at 4 s, so constant-acceleration plans are reproduced exactly);
-the heading is a not-a-knot cubic spline of the (unwrapped) pose headings. Velocity and
-acceleration are the spline's first and second derivatives, rotated into the body frame
-(x longitudinal, y lateral), at t = 0, 0.1 .. 4 s. So the
-ego follows the plan exactly through its 8 poses (a tracker would lag slightly), and a plan that
-contradicts the current speed shows up as a hard acceleration, where an LQR would saturate instead.
-Other differences: agents are non-reactive log replay (as NAVSIM v1); the drivable area is our
-procedural map; the PDM-Closed reference is IDM on the route centreline at several speeds only
-(no lateral offsets, see ``model.data.generate``).
+How 8 poses become 41 states: ``model.evaluation.ego.trajectories_to_states`` (cubic splines
+through the poses, started at the current velocity; NAVSIM tracks the plan with an LQR controller
+and a kinematic bicycle model instead). Other differences: the drivable area is our procedural
+map; the PDM-Closed reference is IDM on the route centreline at several speeds only (no lateral
+offsets, see ``model.data.generate``).
 
-NAVSIM v2 (EPDMS) is the same scorer with ``PDMScorerConfig(extended_metrics=True)`` (``EPDMS_CONFIG``):
-the v1 sub-scores and PDMS are computed exactly as above and ``PDMResult.extended`` adds
+v2 (EPDMS) is the same scorer with ``PDMScorerConfig(extended_metrics=True)`` (``EPDMS_CONFIG``),
+following navsim main (``NAVSIM_VERSION``): the v1 sub-scores and PDMS are computed as above and
+``PDMResult.extended`` adds, each rule in the docstring of the function that computes it,
 
-* DDC (v2): travel with the box centre outside the route's roadblocks (every lane of the road
-  directions the route uses, ``RoadMap.route_direction_area``) and outside intersections, summed over
-  a 1 s window; max < 2 m gives 1, < 6 m 0.5, else 0;
-* TLC: 0 if the ego box touches the stop line of a red signal at any step (``TrafficLights``);
-* LK: 0 if the box centre is more than 0.5 m from the route centreline for 2 s (20 consecutive
-  steps), steps with the centre in an intersection excused;
-* HC: the v1 comfort checks on the human past (``ScorerContext.history_states``, 10 Hz up to t = 0)
-  followed by the simulated future (the future alone when no history is given);
-* EC: the RMS, over the overlapping 3.5 s, of the differences between this plan's and the previous
-  frame's plan (made 0.5 s earlier, ``previous_trajectories``) acceleration magnitude, jerk, yaw rate
-  and yaw acceleration must stay within 0.7 m/s^2, 0.5 m/s^3, 0.1 rad/s and 0.1 rad/s^2 (1 when no
-  previous plan is given);
+* NC and TTC (v2): tracks overlapping the ego at t = 0 are scored, a track is stopped by its speed
+  at its first observation, and TTC evaluates ego steps 0 .. 31 only;
+* DDC (v2): as v1, with steps whose centre is in an intersection ignored;
+* TLC: 0 if the ego box touches a red on-route signal's connector (``traffic_light_compliance``);
+* LK: 0 after 20 counted steps (2 s) with the centre more than 0.5 m from the route centreline,
+  intersection steps neither counted nor breaking the run (``lane_keeping``);
+* HC: v2's comfort checks on the human past up to t = -0.2 s followed by the simulated future
+  (``history_comfort``; 1 without a past);
+* EC: two-frame extended comfort against the plan made 0.5 s earlier (``extended_comfort``); not
+  evaluated (NaN) without a previous plan, when its weight drops out;
 * EP (v2): raw progress / max(raw progress x NC x DAC x DDC x TLC) over the batch (joint) or over
   itself and the reference, clipped to [0, 1], when that exceeds 5 m; else 1;
-* the human-penalty filter: a metric the logged human trajectory (``ScorerContext.human_trajectory``)
-  scores 0 on is set to 1 for every proposal (NC, DAC, DDC, TLC, TTC, LK, HC);
-* EPDMS = NC x DAC x DDC x TLC x (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16.
+* the human-penalty filter: the logged human trajectory (``ScorerContext.human_trajectory``) is
+  scored alone, without its past; every metric it scores 0 on is set to 1 for every proposal
+  (NC, DAC, DDC, TLC, TTC or LK; EP and HC cannot be 0 for it), after EP is computed;
+* EPDMS = NC x DAC x DDC x TLC x (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16 (``weighted_epdms``).
 
 With ``reactive_traffic=True`` and a context that carries ``ReactiveTraffic`` (the hard split),
 vehicles follow IDM from their logged t = 0 state and react to each proposal's simulated ego
@@ -173,7 +167,8 @@ class ScorerContext:
     ego_velocity: np.ndarray
     ego_acceleration: np.ndarray
     reference_progress: float = 0.0
-    # NAVSIM v2 inputs (all optional; absent ones make their term 1, see the module docstring)
+    # NAVSIM v2 inputs (all optional: without lights TLC is 1, without a history HC is 1, without
+    # a human plan nothing is filtered, without a previous velocity EC cannot be evaluated)
     traffic_lights: TrafficLights | None = None
     history_states: np.ndarray | None = None  # (H, 7) human states at 10 Hz, the last at t = 0
     human_trajectory: np.ndarray | None = None  # (8, 3) logged human plan, for the penalty filter
