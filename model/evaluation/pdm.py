@@ -430,10 +430,12 @@ def red_light_areas(road_map: RoadMap, lights: TrafficLights) -> list[shapely.Ge
     """Per signal, the area that is a red-light pseudo-object while it is red (None: not on the route).
 
     ``PDMObservation._get_traffic_light_geometries`` (navsim main) turns a red signal into the
-    polygon of the lane connector it controls, and only for connectors on the route. Our signals
-    are stop lines, so a signal is on the route when the route centreline crosses its stop line, and
-    its connector is the route corridor (the on-route lane's width) from where the route enters the
-    stop line to where it leaves the intersection (to the stop line's far edge without one).
+    polygon of the lane connector it controls, and only for connectors on the route; a connector
+    starts at its stop line. Our signals are stop lines, so a signal is on the route when the route
+    centreline crosses its stop line, and its connector is the route corridor (the on-route lane's
+    width) from where the route enters the stop line to where it leaves the intersection (to the
+    stop line's far edge without one), cut off at the stop line's near edge (where the route curves
+    there, a flat end across the route would reach back past the line).
     """
     route = road_map.route_line
     widths = [lane.width for lane in road_map.lanes if lane.on_route]
@@ -448,14 +450,30 @@ def red_light_areas(road_map: RoadMap, lights: TrafficLights) -> list[shapely.Ge
         start, end = float(along.min()), float(along.max())
         if road_map.intersection_area is not None:
             inside = route.intersection(road_map.intersection_area)
-            for piece in shapely.get_parts(inside):
-                piece_along = route.project(shapely.points(shapely.get_coordinates(piece)))
-                if piece_along.size and piece_along.max() > start:
-                    end = max(end, float(piece_along.max()))
-                    break
-        corridor = shapely.ops.substring(route, start, end)
-        areas.append(corridor.buffer(half_width, cap_style="flat"))
+            spans = [
+                route.project(shapely.points(shapely.get_coordinates(piece)))
+                for piece in shapely.get_parts(inside)
+            ]
+            after = [(float(a.min()), float(a.max())) for a in spans if a.size and a.max() > start]
+            if after:
+                end = max(end, min(after)[1])
+        corridor = shapely.ops.substring(route, start, end).buffer(half_width, cap_style="flat")
+        areas.append(corridor.intersection(_past_near_edge(stop_line, route.interpolate(start))))
     return areas
+
+
+def _past_near_edge(stop_line: np.ndarray, entry: shapely.Point) -> shapely.Polygon:
+    """The half-plane (as a large rectangle) past the stop-line edge nearest to ``entry``."""
+    edges = [(stop_line[k], stop_line[(k + 1) % len(stop_line)]) for k in range(len(stop_line))]
+    a, b = min(edges, key=lambda edge: shapely.LineString(edge).distance(entry))
+    along = (b - a) / np.linalg.norm(b - a)
+    normal = np.array([-along[1], along[0]])
+    if normal @ (stop_line.mean(0) - a) < 0:
+        normal = -normal
+    far = 1e4
+    return shapely.Polygon(
+        [a - far * along, b + far * along, b + far * along + far * normal, a - far * along + far * normal]
+    )
 
 
 def traffic_light_compliance(

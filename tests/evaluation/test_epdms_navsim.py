@@ -307,6 +307,16 @@ def test_a_red_light_is_its_on_route_lane_connector():
     crossing = replace(ROAD, intersection_polygons=(box,))
     inside = V2.score(constant_speed_plan(10.0), context(crossing, traffic_lights=red_light(behind)))
     assert inside.extended.tlc[0] == 0.0 and inside.extended.epdms[0] == 0.0
+    # (3) The connector starts at the stop line even where the route already turns there: a route
+    # bending 45 degrees right at x = 4 crosses a red line at x in [4.5, 5]. A flat end across the
+    # route at (4.5, -0.5) would reach back to x = 4.5 - 1.75 sin 45 = 3.26 on its right, under the
+    # standing ego's front-right corner (4.049, -1.149); cut at the line, the ego is clear: TLC 1.
+    k = np.arange(0.0, 30.0, 0.5)
+    bend = np.concatenate([np.stack([k - 60.0, 0 * k], -1)[k - 60.0 < 4.0], np.stack([4 + k, -k], -1)])
+    turning = replace(ROAD, route=bend)
+    ahead = np.array([[4.5, -8.0], [5.0, -8.0], [5.0, 3.0], [4.5, 3.0]])
+    standing = V2.score(np.zeros((8, 3)), context(turning, speed=0.0, traffic_lights=red_light(ahead)))
+    assert standing.extended.tlc[0] == 1.0
 
 
 def test_v1_driving_direction_counts_every_lane_of_the_route_roadblocks():
