@@ -151,7 +151,7 @@ def _baselines(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.epdms import epdms_mode
+    from model.evaluation.epdms import epdms_mode, navsim_version
     from model.evaluation.runner import evaluate, format_table
 
     try:
@@ -183,6 +183,7 @@ def _baselines(args: argparse.Namespace) -> int:
         out = {
             "split": args.split,
             "metric": args.metric,
+            "navsim_version": navsim_version(args.metric),
             "traffic": traffic,
             "stages": stages,
             "samples": len(samples),
@@ -330,7 +331,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.data.generate import iter_split
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
-    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms
+    from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms, navsim_version
     from model.evaluation.plan import (
         evaluate_model,
         evaluate_model_epdms,
@@ -391,6 +392,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     out = {
         "split": args.split,
         "metric": args.metric,
+        "navsim_version": navsim_version(args.metric),
         "traffic": traffic,
         "stages": stages,
         "samples": len(samples),
