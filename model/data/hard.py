@@ -364,8 +364,9 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
         ref = PDMScorer(EPDMS_CONFIG).score(
             proposals, replace(sample.scorer_context(), human_trajectory=None), joint=True
         )
-        masked = ref.progress * ref.extended.nc * ref.extended.dac * ref.extended.ddc * ref.extended.tlc
-        best = int(np.lexsort((ref.progress, ref.extended.epdms))[-1])
+        ext = ref.extended_metrics()
+        masked = ref.progress * ext.nc * ext.dac * ext.ddc * ext.tlc
+        best = int(np.lexsort((ref.progress, ext.epdms))[-1])
         return replace(sample, reference_trajectory=proposals[best], reference_progress=float(masked[best]))
 
     def _reactive(parts: dict, kept: list[str]) -> ReactiveTraffic:
@@ -428,7 +429,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
     check = PDMScorer(EPDMS_CONFIG).score(
         sample.expert_trajectory, replace(sample.scorer_context(), human_trajectory=None)
     )
-    if check.extended.tlc[0] < 1.0 or check.extended.nc[0] < 1.0:
+    if check.extended_metrics().tlc[0] < 1.0 or check.extended_metrics().nc[0] < 1.0:
         return None
     return sample
 

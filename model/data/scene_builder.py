@@ -255,7 +255,7 @@ def agent_tracks(
     paths: dict[str, Path],
     runs: dict[str, PathRun],
     origin: np.ndarray,
-    window: slice = slice(None),
+    window: slice | np.ndarray = slice(None),
 ) -> AgentTracks:
     """Every background vehicle's run over the timeline ``window``, in the ego frame at ``origin``."""
     names = list(traffic.meta)

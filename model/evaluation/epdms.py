@@ -135,7 +135,7 @@ def _row(result: PDMResult, config: PDMScorerConfig, ec: float | None = None) ->
     """EPDMS sub-scores and v1 PDMS of a one-plan result; ``ec`` replaces its EC (and EPDMS)."""
     row = {**result.epdms_row(0), "pdms": float(result.pdms[0])}
     if ec is not None:
-        ext = result.extended
+        ext = result.extended_metrics()
         multiplicative = ext.nc * ext.dac * ext.ddc * ext.tlc
         row["ec"] = float(ec)
         row["epdms"] = float(
@@ -203,12 +203,14 @@ def score_epdms(
     if len(follow_up_plans) != len(sample.follow_ups) or not sample.follow_ups:
         raise ValueError(f"expected {len(sample.follow_ups)} follow-up plans, got {len(follow_up_plans)}")
     previous_scene = sample.previous_frame
+    previous_plans: list[np.ndarray] = []
     if previous_plan is None or previous_follow_up_plans is None:
         previous_scene = None
-    if previous_scene is not None and len(previous_follow_up_plans) != len(previous_scene.follow_ups):
+    else:
+        previous_plans = list(previous_follow_up_plans)
+    if previous_scene is not None and len(previous_plans) != len(previous_scene.follow_ups):
         raise ValueError(
-            f"expected {len(previous_scene.follow_ups)} previous follow-up plans, "
-            f"got {len(previous_follow_up_plans)}"
+            f"expected {len(previous_scene.follow_ups)} previous follow-up plans, got {len(previous_plans)}"
         )
     current, previous = _score_pair(sample, plan, previous_scene, previous_plan, scorer)
     if previous_scene is None:
@@ -224,12 +226,15 @@ def score_epdms(
                 sample.follow_ups,
                 follow_up_plans,
                 previous_scene.follow_ups,
-                previous_follow_up_plans,
+                previous_plans,
                 strict=True,
             )
         ]
         stage_two = [now for now, _ in pairs]
-        previous_stage_two = [before for _, before in pairs]
+        previous_stage_two = []
+        for _, before in pairs:
+            assert before is not None  # each previous follow-up is a scene with a plan
+            previous_stage_two.append(before)
     starts = np.stack([start for start, _ in sample.follow_ups])
     group = _group(current, stage_two, stage_two_weights(np.asarray(plan)[-1], starts))
     if previous is None:

@@ -220,11 +220,15 @@ class PDMResult:
     def row(self, index: int) -> dict[str, float]:
         return {name: float(getattr(self, name)[index]) for name in METRIC_NAMES}
 
-    def epdms_row(self, index: int) -> dict[str, float]:
-        """The NAVSIM v2 sub-scores and EPDMS of one proposal (needs ``extended_metrics``)."""
+    def extended_metrics(self) -> ExtendedMetrics:
+        """The NAVSIM v2 metrics (computed with ``PDMScorerConfig(extended_metrics=True)`` only)."""
         if self.extended is None:
             raise ValueError("EPDMS was not computed: score with PDMScorerConfig(extended_metrics=True)")
-        return self.extended.row(index)
+        return self.extended
+
+    def epdms_row(self, index: int) -> dict[str, float]:
+        """The NAVSIM v2 sub-scores and EPDMS of one proposal (needs ``extended_metrics``)."""
+        return self.extended_metrics().row(index)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -337,7 +341,7 @@ def history_comfort(history_states: np.ndarray | None, states: np.ndarray) -> np
     padded = np.concatenate([np.broadcast_to(history[:kept], (n, kept, 7)), states], axis=1)
     rate = np.concatenate([np.broadcast_to(history_rate[:kept], (n, kept)), future_rate], axis=1)
     accel = np.concatenate([np.broadcast_to(history_accel[:kept], (n, kept)), future_accel], axis=1)
-    return history_comfort_checks(padded, rate, accel).all(-1).astype(np.float64)
+    return np.asarray(history_comfort_checks(padded, rate, accel).all(-1), dtype=np.float64)
 
 
 def comfort_signals(states: np.ndarray) -> np.ndarray:
@@ -415,8 +419,8 @@ def weighted_epdms(
         + config.history_comfort_weight * hc
         + ec_weight * np.where(missing, 0.0, ec)
     )
-    total = config.progress_weight + config.ttc_weight + config.lane_keeping_weight
-    total = total + config.history_comfort_weight + ec_weight
+    fixed = config.progress_weight + config.ttc_weight + config.lane_keeping_weight
+    total = fixed + config.history_comfort_weight + ec_weight
     return multiplicative * weighted / total
 
 
@@ -613,9 +617,9 @@ class PDMScorer:
         # shared by all proposals) or N (reactive traffic, one simulation per proposal)
         agents = context.agents
         horizon = n_time + TTC_STEPS[-1]
-        reactive = self.config.reactive_traffic and context.reactive is not None and len(agents) > 0
-        if reactive:
-            a_poses, a_vel = context.reactive.simulate(states, horizon)
+        reactive = context.reactive if self.config.reactive_traffic and len(agents) > 0 else None
+        if reactive is not None:
+            a_poses, a_vel = reactive.simulate(states, horizon)
         else:
             a_poses = agents.poses[:, T0_INDEX : T0_INDEX + horizon]
             if a_poses.shape[1] < horizon and len(agents):
@@ -632,6 +636,7 @@ class PDMScorer:
         )
         a_speed = np.hypot(a_vel[..., 0], a_vel[..., 1])
         a_static = np.array([kind == "static" for kind in agents.kinds], dtype=bool)
+        a_valid: np.ndarray
         if agents.valid is None:
             a_valid = np.ones(a_poses.shape[1:3], dtype=bool)
         else:
@@ -752,7 +757,7 @@ class PDMScorer:
         located = road_map.route_progress(np.concatenate([centers[:, 0], centers[:, -1]]))
         progress = np.clip(located[n:] - located[:n], 0.0, None)
 
-        comfort = comfort_checks(states).all(-1).astype(np.float64)
+        comfort = np.asarray(comfort_checks(states).all(-1), dtype=np.float64)
 
         # ---- aggregate (PDMScorer._aggregate_scores)
         multiplicative = nc * dac
@@ -847,7 +852,7 @@ class PDMScorer:
                 previous_velocity=None,
                 reference_progress=0.0,
             )
-            human_row = self.score(context.human_trajectory, human_context).extended.row(0)
+            human_row = self.score(context.human_trajectory, human_context).extended_metrics().row(0)
             for name in HUMAN_FILTERED_METRICS:
                 if human_row[name] == 0.0:
                     metrics[name] = np.ones(n)
