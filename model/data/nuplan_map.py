@@ -77,6 +77,14 @@ class MapFormatError(ValueError):
     """A map file that is missing or not a nuPlan GeoPackage of the expected schema."""
 
 
+class MissingMapError(MapFormatError):
+    """A log's ``map_location`` has no ``maps/<location>/<version>/map.gpkg``."""
+
+
+class NoRouteError(ValueError):
+    """No lane of the route's roadblocks near the ego: this scene cannot be scored on this map."""
+
+
 @dataclass(frozen=True)
 class MapLane:
     """A lane or lane connector of a nuPlan map, in map (UTM) coordinates."""
@@ -407,7 +415,7 @@ class NuPlanMap:
         origin = np.asarray(origin, dtype=np.float64)
         sequence = self.route_lane_sequence(origin, route_roadblocks)
         if not sequence:
-            raise MapFormatError(
+            raise NoRouteError(
                 f"{self.path}: no lane of the route's roadblocks within 10 m of the ego at "
                 f"({origin[0]:.1f}, {origin[1]:.1f}): wrong map for this log?"
             )
@@ -464,14 +472,14 @@ class MapLibrary:
     def path(self, location: str) -> Path:
         base = Path(self.root) / "maps" / location
         if not base.is_dir():
-            raise MapFormatError(
+            raise MissingMapError(
                 f"no map for location {location!r}: {base} missing (expected "
                 f"<root>/maps/{location}/<version>/map.gpkg, e.g. the nuPlan maps' us-nv-las-vegas-strip/"
                 "9.15.1915/map.gpkg)"
             )
         versions = sorted(p for p in base.iterdir() if (p / "map.gpkg").is_file())
         if not versions:
-            raise MapFormatError(f"{base}: no <version>/map.gpkg inside")
+            raise MissingMapError(f"{base}: no <version>/map.gpkg inside")
         return versions[-1] / "map.gpkg"
 
     def get(self, location: str) -> NuPlanMap:

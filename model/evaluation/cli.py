@@ -39,7 +39,9 @@ def register(cli: CommandLine) -> None:
         _baselines,
         group="eval",
     )
-    parser.add_argument("--samples", type=_positive, default=500, help="samples to score (default 500)")
+    parser.add_argument(
+        "--samples", type=_positive, default=None, help="samples to score (default 500; a real split: all)"
+    )
     add_scoring_arguments(parser)
     parser.add_argument(
         "--vocabulary-samples",
@@ -60,7 +62,9 @@ def register(cli: CommandLine) -> None:
         _eval_plan,
         group="eval",
     )
-    plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
+    plan.add_argument(
+        "--samples", type=_positive, default=None, help="test samples (default 300; a real split: all)"
+    )
     add_scoring_arguments(plan)
     plan.add_argument(
         "--top-k",
@@ -147,16 +151,42 @@ def _add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
 
+def _scored_samples(args: argparse.Namespace, procedural_count: int) -> list:
+    """The samples ``--data`` / ``--split`` / ``--samples`` name (``model.data.sources``); sets
+    ``args.split`` to the source's default test split when not given. Raises ValueError."""
+    from model.data.sources import DEFAULT_TEST_SPLIT, load_samples
+
+    args.split = args.split or DEFAULT_TEST_SPLIT[args.data.kind]
+    if not args.data.scoreable:
+        raise ValueError(
+            f"{args.data.kind} samples have no map: PDM scoring needs --data procedural or navsim"
+        )
+    count = args.samples or (procedural_count if args.data.kind == "procedural" else None)
+    samples = load_samples(args.data, args.split, count)
+    if not samples:
+        raise ValueError(f"{args.data} {args.split}: no samples")
+    return samples
+
+
+def _title(args: argparse.Namespace, count: int) -> str:
+    from model.data.sources import describe
+
+    return f"{describe(args.data, args.split)}, {count} samples"
+
+
 def _baselines(args: argparse.Namespace) -> int:
-    from model.data.generate import iter_split
+    from model.data.openscene import DataLayoutError
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
     from model.evaluation.epdms import epdms_mode
     from model.evaluation.runner import evaluate, format_table
 
     try:
-        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
-    except ValueError as error:
+        traffic, stages = epdms_mode(args.split or "test", args.metric, args.traffic, args.stages)
+        t0 = time.perf_counter()
+        samples = _scored_samples(args, 500)
+        generate_s = time.perf_counter() - t0
+    except (ValueError, DataLayoutError) as error:
         print(error, file=sys.stderr)
         return 2
     t0 = time.perf_counter()
@@ -165,9 +195,6 @@ def _baselines(args: argparse.Namespace) -> int:
         return 2
     anchors = train_anchors(args.vocabulary_samples, args.num_anchors, cache_dir=args.cache_dir)
     vocabulary_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    samples = list(iter_split(args.split, args.samples))
-    generate_s = time.perf_counter() - t0
     columns = None
     reports: Sequence[PlannerReport]
     if args.metric == "epdms":
@@ -202,11 +229,11 @@ def _baselines(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     if columns is None:
-        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+        print(f"{_title(args, len(samples))} (sub-scores and PDMS in %)")
         print(format_table(reports))
     else:
         print(
-            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"{_title(args, len(samples))}, NAVSIM v2 EPDMS "
             f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
         )
         print(format_table(reports, columns))
@@ -297,11 +324,14 @@ def _bench_data(args: argparse.Namespace) -> int:
 def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
     """``--split``, ``--metric``, ``--traffic`` and ``--stages``: how a planner is scored (shared by
     ``eval baselines`` and ``eval plan``; resolve them with :func:`model.evaluation.epdms.epdms_mode`)."""
+    from model.data.sources import add_data_argument
+
+    add_data_argument(parser)
     parser.add_argument(
         "--split",
-        choices=("train", "val", "test", "hard"),
-        default="test",
-        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
+        default=None,
+        help="procedural: train, val, test or hard (signalised intersections, reactive traffic, two-stage "
+        "follow-ups); navsim: navtest, navtrain, navmini or a navsim_logs directory (default test / navtest)",
     )
     parser.add_argument(
         "--metric",
@@ -327,7 +357,7 @@ def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
 def _eval_plan(args: argparse.Namespace) -> int:
     import torch
 
-    from model.data.generate import iter_split
+    from model.data.openscene import DataLayoutError
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
     from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms
@@ -343,8 +373,9 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.worlddrive import WorldDrive
 
     try:
-        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
-    except ValueError as error:
+        traffic, stages = epdms_mode(args.split or "test", args.metric, args.traffic, args.stages)
+        samples = _scored_samples(args, 300)
+    except (ValueError, DataLayoutError) as error:
         print(error, file=sys.stderr)
         return 2
     epdms = args.metric == "epdms"
@@ -357,7 +388,6 @@ def _eval_plan(args: argparse.Namespace) -> int:
             print(f"--compare expects NAME=CHECKPOINT, got {entry!r}", file=sys.stderr)
             return 2
         checkpoints[name] = path
-    samples = list(iter_split(args.split, args.samples))
     top_ks = args.top_k or ([] if epdms else [1, 3, 5, 10])
     evaluations = []
     served_k = None
@@ -389,6 +419,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     if baselines and served in means:
         gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
     out = {
+        "data": str(args.data),
         "split": args.split,
         "metric": args.metric,
         "traffic": traffic,
@@ -408,11 +439,11 @@ def _eval_plan(args: argparse.Namespace) -> int:
         return 0
     if epdms:
         print(
-            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"{_title(args, len(samples))}, NAVSIM v2 EPDMS "
             f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
         )
     else:
-        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+        print(f"{_title(args, len(samples))} (sub-scores and PDMS in %)")
     print(format_reports(reports, EPDMS_COLUMNS if epdms else TABLE_COLUMNS))
     if gap is not None:
         print(

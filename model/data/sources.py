@@ -1,0 +1,191 @@
+"""``--data procedural|navsim:ROOT|nuscenes:ROOT``: which samples a command trains or evaluates on.
+
+``parse_data`` is the argparse type; ``open_split`` gives random access to one split of a source
+(``len`` and ``[i]`` -> ``DrivingSample``), ``load_samples`` the first ``count`` samples with a progress
+bar, and ``sample_at`` the same sample again in a worker process (each process opens a split once).
+
+* ``procedural``: the benchmark's splits train / val / test / hard (``model.data.generate``);
+* ``navsim:ROOT``: NAVSIM / OpenScene logs with nuPlan maps (``model.data.openscene``); splits
+  ``navtrain``, ``navtest``, ``navmini`` (NAVSIM's scene filters) or a directory of ``navsim_logs``;
+* ``nuscenes:ROOT``: nuScenes v1.0 tables (``model.data.nuscenes``), open-loop only (no PDM scorer).
+
+``DataSpec.key`` names a source in cache directories: the procedural caches keep their names, a real
+source adds its kind and a hash of its absolute root, so caches of different data never mix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from model.data.sample import DrivingSample
+
+PROCEDURAL_SPLITS = ("train", "val", "test", "hard")
+KINDS = ("procedural", "navsim", "nuscenes")
+DEFAULT_TRAIN_SPLIT = {"procedural": "train", "navsim": "navtrain", "nuscenes": "train"}
+DEFAULT_TEST_SPLIT = {"procedural": "test", "navsim": "navtest", "nuscenes": "val"}
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """A parsed ``--data`` value."""
+
+    kind: str = "procedural"
+    root: str | None = None
+
+    def __str__(self) -> str:
+        return self.kind if self.root is None else f"{self.kind}:{self.root}"
+
+    @property
+    def key(self) -> str:
+        if self.kind == "procedural":
+            return "procedural"
+        digest = hashlib.sha1(str(Path(self.root or ".").resolve()).encode()).hexdigest()[:10]
+        return f"{self.kind}-{digest}"
+
+    @property
+    def scoreable(self) -> bool:
+        """Whether its samples carry maps for the PDM scorer."""
+        return self.kind in ("procedural", "navsim")
+
+    def check_split(self, split: str) -> None:
+        if self.kind == "procedural" and split not in PROCEDURAL_SPLITS:
+            raise ValueError(
+                f"--split {split!r}: the procedural benchmark has {', '.join(PROCEDURAL_SPLITS)}"
+            )
+
+
+def parse_data(text: str) -> DataSpec:
+    """``procedural``, ``navsim:ROOT`` or ``nuscenes:ROOT`` (argparse type)."""
+    kind, sep, root = text.partition(":")
+    if kind not in KINDS or (kind == "procedural") == bool(sep):
+        raise argparse.ArgumentTypeError(f"expected procedural, navsim:ROOT or nuscenes:ROOT, got {text!r}")
+    if kind != "procedural" and not root:
+        raise argparse.ArgumentTypeError(f"{kind}: needs a root directory ({kind}:ROOT)")
+    return DataSpec(kind, root or None)
+
+
+def as_spec(data: DataSpec | str | None) -> DataSpec:
+    if data is None:
+        return DataSpec()
+    if isinstance(data, DataSpec):
+        return data
+    try:
+        return parse_data(data)
+    except argparse.ArgumentTypeError as error:
+        raise ValueError(str(error)) from error
+
+
+def add_data_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data",
+        type=parse_data,
+        default=DataSpec(),
+        metavar="procedural|navsim:ROOT|nuscenes:ROOT",
+        help="where the samples come from (default procedural; docs/data.md has the on-disk layouts)",
+    )
+
+
+def open_split(data: DataSpec | str | None, split: str, size: int | None = None) -> Sequence[DrivingSample]:
+    """Random access to ``split`` of ``data`` (procedural: the first ``size`` samples, default 10^6)."""
+    spec = as_spec(data)
+    spec.check_split(split)
+    if spec.kind == "procedural":
+        from model.data.generate import ProceduralDataset
+
+        return ProceduralDataset(split, size or 1_000_000)
+    if spec.kind == "navsim":
+        from model.data.openscene import OpenSceneDataset
+
+        return OpenSceneDataset(Path(spec.root or "."), split)
+    from model.data.nuscenes import NuScenesDataset
+
+    return NuScenesDataset(Path(spec.root or "."), split)
+
+
+_OPEN: dict[tuple[str, str], Any] = {}
+
+
+def sample_at(data: DataSpec | str | None, split: str, index: int) -> DrivingSample:
+    """``open_split(data, split)[index]``, the split opened once per process."""
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        from model.data.generate import make_sample
+
+        return make_sample(split, index)
+    key = (str(spec), split)
+    if key not in _OPEN:
+        _OPEN[key] = open_split(spec, split)
+    return _OPEN[key][index]
+
+
+def split_size(data: DataSpec | str | None, split: str, wanted: int | None) -> int:
+    """How many samples a command gets: ``wanted`` (procedural), at most the split's size otherwise."""
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        if wanted is None:
+            raise ValueError("the procedural benchmark needs a sample count")
+        return wanted
+    size = len(sample_source(spec, split))
+    return size if wanted is None else min(wanted, size)
+
+
+def sample_source(data: DataSpec | str | None, split: str) -> Sequence[DrivingSample]:
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        return open_split(spec, split)
+    key = (str(spec), split)
+    if key not in _OPEN:
+        _OPEN[key] = open_split(spec, split)
+    return _OPEN[key]
+
+
+def load_samples(
+    data: DataSpec | str | None, split: str, count: int | None, progress: bool = True
+) -> list[DrivingSample]:
+    """The first ``count`` samples of ``split`` (all of a real split when None), with a progress bar;
+    a real sample that fails to load (an undecodable image, a broken map crop) is skipped and counted."""
+    from tqdm import tqdm
+
+    from model.data.nuplan_map import MissingMapError
+
+    spec = as_spec(data)
+    size = split_size(spec, split, count)
+    source = sample_source(spec, split)
+    samples = []
+    failed = 0
+    for index in tqdm(range(size), desc=f"load {split}", disable=not progress or spec.kind == "procedural"):
+        if spec.kind == "procedural":
+            samples.append(source[index])
+            continue
+        try:
+            samples.append(source[index])
+        except MissingMapError:
+            raise
+        except (ValueError, KeyError, IndexError) as error:
+            failed += 1
+            import logging
+
+            logging.getLogger(__name__).warning("%s %s[%d] skipped: %s", spec, split, index, error)
+    skipped = dict(getattr(source, "skipped", {}) or {})
+    if failed:
+        skipped["failed to load"] = failed
+    if skipped and progress:
+        import sys
+
+        print(
+            f"{spec} {split}: skipped " + ", ".join(f"{n} ({r})" for r, n in skipped.items()), file=sys.stderr
+        )
+    return samples
+
+
+def describe(data: DataSpec | str | None, split: str) -> str:
+    """A table title's source: "Procedural benchmark, test split" or "NAVSIM navtest (ROOT)"."""
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        return f"Procedural benchmark, {split} split"
+    return f"{'NAVSIM' if spec.kind == 'navsim' else 'nuScenes'} {split} ({spec.root})"
