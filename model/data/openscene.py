@@ -246,6 +246,16 @@ class OpenSceneDataset:
     def __len__(self) -> int:
         return len(self.refs)
 
+    def expert_trajectory(self, index: int) -> np.ndarray:
+        """(8, 3) logged plan of scene ``index`` without building the sample (no map, no images):
+        what the anchor vocabulary's k-means needs."""
+        ref = self.refs[index]
+        frames = self._read_log(ref.log_name)
+        if frames is None:
+            raise DataLayoutError(f"{self.logs_dir / ref.log_name}.pkl became unreadable")
+        window = frames[ref.start : ref.start + self.scene_filter.num_frames]
+        return logged_plan(window, self.scene_filter.num_history_frames - 1)
+
     def __getitem__(self, index: int) -> DrivingSample:
         ref = self.refs[index]
         frames = self._read_log(ref.log_name)
@@ -476,6 +486,21 @@ def pdm_closed_reference(
     return proposals[best], float(scores.masked_progress[best])
 
 
+def _ego_keyframes(window: list[dict], current_index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe times (s from the current frame) and ego poses in the current ego frame."""
+    current = window[current_index]
+    origin = _global_pose(current)
+    times = np.array([(f["timestamp"] - current["timestamp"]) / 1e6 for f in window], dtype=np.float64)
+    return times, poses_to_local(np.stack([_global_pose(f) for f in window]), origin)
+
+
+def logged_plan(window: list[dict], current_index: int) -> np.ndarray:
+    """(8, 3) logged ego poses at t = 0.5 .. 4 s in the current ego frame (the expert trajectory)."""
+    times, poses = _ego_keyframes(window, current_index)
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    return np.array([[np.interp(t, times, poses[:, k]) for k in range(3)] for t in POSE_TIMES_S])
+
+
 def build_sample(
     window: list[dict],
     current_index: int,
@@ -488,12 +513,9 @@ def build_sample(
     """The ``DrivingSample`` of one scene (its keyframes ``window``, current at ``current_index``)."""
     current = window[current_index]
     origin = _global_pose(current)
-    times = np.array([(f["timestamp"] - current["timestamp"]) / 1e6 for f in window], dtype=np.float64)
-    poses = poses_to_local(np.stack([_global_pose(f) for f in window]), origin)
+    times, poses = _ego_keyframes(window, current_index)
     ego_poses = interpolate_poses(times, poses)
-    unwrapped = poses.copy()
-    unwrapped[:, 2] = np.unwrap(unwrapped[:, 2])
-    expert = np.array([[np.interp(t, times, unwrapped[:, k]) for k in range(3)] for t in POSE_TIMES_S])
+    expert = logged_plan(window, current_index)
     state = np.asarray(current["ego_dynamic_state"], dtype=np.float64)
     status = EgoStatus(
         velocity=(float(state[0]), float(state[1])),

@@ -17,12 +17,22 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
+
+import numpy as np
 
 from model.data.sample import DrivingSample
+
+
+class SampleSource(Protocol):
+    """Random access to one split's samples."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> DrivingSample: ...
+
 
 PROCEDURAL_SPLITS = ("train", "val", "test", "hard")
 KINDS = ("procedural", "navsim", "nuscenes")
@@ -90,7 +100,7 @@ def add_data_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def open_split(data: DataSpec | str | None, split: str, size: int | None = None) -> Sequence[DrivingSample]:
+def open_split(data: DataSpec | str | None, split: str, size: int | None = None) -> SampleSource:
     """Random access to ``split`` of ``data`` (procedural: the first ``size`` samples, default 10^6)."""
     spec = as_spec(data)
     spec.check_split(split)
@@ -134,7 +144,7 @@ def split_size(data: DataSpec | str | None, split: str, wanted: int | None) -> i
     return size if wanted is None else min(wanted, size)
 
 
-def sample_source(data: DataSpec | str | None, split: str) -> Sequence[DrivingSample]:
+def sample_source(data: DataSpec | str | None, split: str) -> SampleSource:
     spec = as_spec(data)
     if spec.kind == "procedural":
         return open_split(spec, split)
@@ -189,3 +199,48 @@ def describe(data: DataSpec | str | None, split: str) -> str:
     if spec.kind == "procedural":
         return f"Procedural benchmark, {split} split"
     return f"{'NAVSIM' if spec.kind == 'navsim' else 'nuScenes'} {split} ({spec.root})"
+
+
+def expert_trajectories(data: DataSpec | str | None, split: str, count: int) -> np.ndarray:
+    """(N, 8, 3) expert plans of the first ``count`` samples (at most the split's size)."""
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        from model.evaluation.anchors import expert_trajectories as procedural
+
+        return procedural(split, count)
+    source = sample_source(spec, split)
+    size = min(count, len(source))
+    light = getattr(source, "expert_trajectory", None)
+    return np.stack([light(i) if light else source[i].expert_trajectory for i in range(size)])
+
+
+def data_anchors(
+    data: DataSpec | str | None, split: str, num_samples: int, num_anchors: int, cache_dir: str | Path | None
+) -> np.ndarray:
+    """The anchor vocabulary: procedural, the benchmark's (``train_anchors``); a real source, the
+    k-means of its own ``split`` experts (the paper's vocabulary is k-means over navtrain), cached."""
+    from model.evaluation.anchors import fit_anchors, train_anchors
+
+    spec = as_spec(data)
+    if spec.kind == "procedural":
+        return train_anchors(num_samples, num_anchors, cache_dir=cache_dir)
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"anchors_{spec.key}_{Path(split).stem}{num_samples}_k{num_anchors}.npy"
+        if path.exists():
+            return np.load(path)
+    experts = expert_trajectories(spec, split, num_samples)
+    if len(experts) < num_anchors:
+        import sys
+
+        print(
+            f"{spec} {split}: {len(experts)} samples, fewer than the {num_anchors} anchors to fit: using "
+            "the procedural benchmark's vocabulary",
+            file=sys.stderr,
+        )
+        return train_anchors(num_samples, num_anchors, cache_dir=cache_dir)
+    anchors = fit_anchors(experts, num_anchors)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, anchors)
+    return anchors

@@ -80,6 +80,12 @@ def _crop(text: str) -> tuple[int, int]:
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
+    from model.data.sources import add_data_argument
+
+    add_data_argument(parser)
+    parser.add_argument(
+        "--split", default=None, help="training split (default: train, or navtrain for --data navsim:ROOT)"
+    )
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--cache-dir", default="runs/cache", help="frame/latent caches (default runs/cache)")
     parser.add_argument(
@@ -187,6 +193,7 @@ def _options(args: argparse.Namespace, **overrides):
 
     fields = PhaseOptions.__dataclass_fields__
     values = {name: getattr(args, name) for name in fields if hasattr(args, name)}
+    values["data"] = str(values.get("data", "procedural"))
     values.update(overrides)
     return PhaseOptions(**values)
 

@@ -72,6 +72,14 @@ class PhaseOptions:
     align_weight: float = 1.0
     candidate_sampling: str = "paper"  # rewarder: "paper" (top-1, 3 lowest, 3 random) or "served"
     stop_after: int | None = None  # save and stop at this step (continue with a rerun)
+    data: str = "procedural"  # model.data.sources: procedural, navsim:ROOT
+    split: str | None = None  # training split; None: the source's (train, navtrain)
+
+    @property
+    def train_split(self) -> str:
+        from model.data.sources import DEFAULT_TRAIN_SPLIT, as_spec
+
+        return self.split or DEFAULT_TRAIN_SPLIT[as_spec(self.data).kind]
 
     def train_config(self) -> TrainConfig:
         return TrainConfig(
@@ -86,7 +94,18 @@ class PhaseOptions:
 
 
 def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
-    """The benchmark's 256 k-means anchors (``model.evaluation.anchors.train_anchors``, cached)."""
+    """The benchmark's 256 k-means anchors (``model.evaluation.anchors.train_anchors``, cached); for
+    real data the k-means of its training split's experts (``model.data.sources.data_anchors``)."""
+    if options.data != "procedural":
+        from model.data.sources import data_anchors
+
+        return data_anchors(
+            options.data,
+            options.train_split,
+            options.vocabulary_samples,
+            get_config(options.preset).num_anchors,
+            options.anchors_cache_dir,
+        )
     return train_anchors(
         options.vocabulary_samples,
         get_config(options.preset).num_anchors,
@@ -99,15 +118,25 @@ def _frames(options: PhaseOptions, context: DistributedContext, anchors: np.ndar
     if context.is_main:
         build_frame_cache(
             options.cache_dir,
-            "train",
+            options.train_split,
             options.train_samples,
             size,
             anchors,
             options.workers,
             options.progress,
+            data=options.data,
         )
     barrier(context)
-    return build_frame_cache(options.cache_dir, "train", options.train_samples, size, anchors, 1, False)
+    return build_frame_cache(
+        options.cache_dir,
+        options.train_split,
+        options.train_samples,
+        size,
+        anchors,
+        1,
+        False,
+        data=options.data,
+    )
 
 
 def _latents(options: PhaseOptions, context: DistributedContext, model, frames):

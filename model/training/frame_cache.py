@@ -50,6 +50,7 @@ class CacheSpec:
     num_anchors: int
     anchors_sha1: str
     version: int = CACHE_VERSION
+    data: str = "procedural"  # model.data.sources.DataSpec: "procedural", "navsim:ROOT", ...
 
 
 def anchors_fingerprint(anchors: np.ndarray) -> str:
@@ -74,17 +75,28 @@ def array_layout(spec: CacheSpec) -> dict[str, tuple[tuple[int, ...], np.dtype]]
 
 
 def render_sample(
-    split: str, index: int, height: int, width: int, anchors: np.ndarray
+    split: str, index: int, height: int, width: int, anchors: np.ndarray, data: str = "procedural"
 ) -> dict[str, np.ndarray]:
-    """Every cached array of one sample (generated, rendered and PDM-scored here)."""
-    sample = make_sample(split, index)
+    """Every cached array of one sample (generated, rendered and PDM-scored here).
+
+    Logged camera frames cannot be re-rendered along another trajectory: for a real source
+    (``data`` other than procedural) the counterfactual row is the expert and its logged future.
+    """
+    from model.data.sources import sample_at
+
+    sample = make_sample(split, index) if data == "procedural" else sample_at(data, split, index)
     expert = sample.expert_trajectory.astype(np.float32)
-    cf_trajectory = anchors[counterfactual_anchor(expert, anchors, split_seed(split, index))]
     anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
+    future = sample.future_frames(height, width)
+    if data == "procedural":
+        cf_trajectory = anchors[counterfactual_anchor(expert, anchors, split_seed(split, index))]
+        cf_future = sample.future_frames(height, width, cf_trajectory.astype(np.float64))
+    else:
+        cf_trajectory, cf_future = expert, future
     return {
         "history": sample.history_frames(height, width),
-        "future": sample.future_frames(height, width),
-        "cf_future": sample.future_frames(height, width, cf_trajectory.astype(np.float64)),
+        "future": future,
+        "cf_future": cf_future,
         "cf_trajectory": cf_trajectory.astype(np.float32),
         "expert": expert,
         "ego": sample.ego_status.to_vector().astype(np.float32),
@@ -96,14 +108,16 @@ def render_sample(
 _WORKER_STATE: dict = {}
 
 
-def _init_worker(split: str, height: int, width: int, anchors: np.ndarray) -> None:
+def _init_worker(split: str, height: int, width: int, anchors: np.ndarray, data: str = "procedural") -> None:
     torch.set_num_threads(1)
-    _WORKER_STATE.update(split=split, height=height, width=width, anchors=anchors)
+    _WORKER_STATE.update(split=split, height=height, width=width, anchors=anchors, data=data)
 
 
 def _render_in_worker(index: int) -> tuple[int, dict[str, np.ndarray]]:
     state = _WORKER_STATE
-    return index, render_sample(state["split"], index, state["height"], state["width"], state["anchors"])
+    return index, render_sample(
+        state["split"], index, state["height"], state["width"], state["anchors"], state["data"]
+    )
 
 
 class FrameCache:
@@ -139,6 +153,10 @@ class FrameCache:
 def cache_directory(base: str | Path, spec: CacheSpec) -> Path:
     """The directory of a spec under ``base`` (name carries split, size, count and vocabulary)."""
     name = f"{spec.split}-{spec.count}-{spec.height}x{spec.width}-a{spec.num_anchors}-{spec.anchors_sha1}"
+    if spec.data != "procedural":
+        from model.data.sources import as_spec
+
+        name = f"{as_spec(spec.data).key}-{Path(spec.split).stem}-{name.split('-', 1)[1]}"
     return Path(base) / name
 
 
@@ -150,10 +168,16 @@ def build_frame_cache(
     anchors: np.ndarray,
     workers: int = 2,
     progress: bool = True,
+    data: str = "procedural",
 ) -> FrameCache:
-    """Build (or finish building) the cache of ``split[0:count]`` and open it. Idempotent."""
+    """Build (or finish building) the cache of ``split[0:count]`` of ``data`` and open it (a real split:
+    at most all its samples). Idempotent."""
+    from model.data.sources import split_size
+
     anchors = np.asarray(anchors, dtype=np.float32)
-    spec = CacheSpec(split, count, size[0], size[1], len(anchors), anchors_fingerprint(anchors))
+    data = str(data)
+    count = split_size(data, split, count)
+    spec = CacheSpec(split, count, size[0], size[1], len(anchors), anchors_fingerprint(anchors), data=data)
     root = cache_directory(base, spec)
     root.mkdir(parents=True, exist_ok=True)
     meta_path = root / "meta.json"
@@ -184,12 +208,12 @@ def build_frame_cache(
                 _flush(arrays, done, done_path)
 
         if workers <= 1:
-            _init_worker(split, size[0], size[1], anchors)
+            _init_worker(split, size[0], size[1], anchors, data)
             for finished, index in enumerate(todo, 1):
                 store(*_render_in_worker(index), finished)
         else:
             context = multiprocessing.get_context("spawn")
-            with context.Pool(workers, _init_worker, (split, size[0], size[1], anchors)) as pool:
+            with context.Pool(workers, _init_worker, (split, size[0], size[1], anchors, data)) as pool:
                 results = pool.imap_unordered(_render_in_worker, todo, chunksize=4)
                 for finished, (index, row) in enumerate(results, 1):
                     store(index, row, finished)

@@ -70,14 +70,19 @@ def choose_candidates(
 _SCORER_STATE: dict = {}
 
 
-def _init_scorer(split: str) -> None:
+def _init_scorer(split: str, data: str = "procedural") -> None:
     torch.set_num_threads(1)
     _SCORER_STATE["split"] = split
+    _SCORER_STATE["data"] = data
 
 
 def _score_pool(job: tuple[int, np.ndarray]) -> np.ndarray:
+    from model.data.sources import sample_at
+
     index, trajectories = job
-    sample = make_sample(_SCORER_STATE["split"], index)
+    data = _SCORER_STATE.get("data", "procedural")
+    split = _SCORER_STATE["split"]
+    sample = make_sample(split, index) if data == "procedural" else sample_at(data, split, index)
     return PDMScorer().score(trajectories.astype(np.float64), sample.scorer_context()).pdms.astype(np.float32)
 
 
@@ -117,9 +122,9 @@ def prepare_candidates(
         "targets": np.zeros((count, NUM_CANDIDATES, *latent_shape), np.float32),
     }
     context = multiprocessing.get_context("spawn")
-    pool = context.Pool(workers, _init_scorer, (frames.spec.split,)) if workers > 1 else None
+    pool = context.Pool(workers, _init_scorer, (frames.spec.split, frames.spec.data)) if workers > 1 else None
     if pool is None:
-        _init_scorer(frames.spec.split)
+        _init_scorer(frames.spec.split, frames.spec.data)
     bar = tqdm(total=count, desc="rewarder candidates", disable=not progress)
     try:
         for start in range(0, count, batch_size):
