@@ -23,6 +23,7 @@ roadblocks of the on-route lanes.
 
 from __future__ import annotations
 
+import json
 import pickle
 from dataclasses import replace
 from pathlib import Path
@@ -35,6 +36,7 @@ from shapely.geometry import LineString, Polygon
 
 from model.data.agents import time_index
 from model.data.geometry import poses_to_global, to_global
+from model.data.nuscenes import scene_splits
 from model.data.openscene import KeyframeBoxes, interpolate_poses, tracks_from_keyframes
 from model.data.sample import DrivingSample
 from model.evaluation.pdm import poses_to_states
@@ -374,4 +376,204 @@ def export_openscene(
             cv2.imwrite(str(path), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
         tokens.append(frames[CURRENT_KEYFRAME]["token"])
     writer.write(root / "maps" / location / MAP_VERSION / "map.gpkg")
+    return tokens
+
+
+# ---------------------------------------------------------------------------------------------
+# nuScenes v1.0 tables
+
+
+NUSCENES_IMAGE_SIZE = (900, 1600)
+
+
+def _nuscenes_scene_names(count: int) -> list[str]:
+    """The devkit's mini_train then mini_val scene names (so the mini splits select them), then
+    ``procedural-<n>`` (split ``all`` only)."""
+    splits = scene_splits()
+    names = list(splits["mini_train"]) + list(splits["mini_val"])
+    return [names[i] if i < len(names) else f"procedural-{i:04d}" for i in range(count)]
+
+
+def export_nuscenes(
+    samples: list[DrivingSample],
+    root: str | Path,
+    version: str = "v1.0-mini",
+    image_size: tuple[int, int] = NUSCENES_IMAGE_SIZE,
+    jpeg_quality: int = 90,
+) -> list[str]:
+    """Write ``samples`` as nuScenes tables under ``root/version`` and CAM_FRONT JPEGs under
+    ``root/samples/CAM_FRONT``: one scene of 14 key frames (t = -1.5 .. 5.0 s) per sample, the
+    agents as annotations (translation, size [w, l, h], rotation), the ego pose of each key frame
+    on its LIDAR_TOP and CAM_FRONT sample_data. Returns the current key frame's sample token of each
+    scene (scene names: ``_nuscenes_scene_names``)."""
+    root = Path(root)
+    tables: dict[str, list[dict]] = {
+        name: []
+        for name in (
+            "scene",
+            "sample",
+            "sample_data",
+            "ego_pose",
+            "calibrated_sensor",
+            "sensor",
+            "sample_annotation",
+            "instance",
+            "category",
+            "log",
+            "map",
+            "attribute",
+            "visibility",
+        )
+    }
+    tables["sensor"] = [
+        {"token": "sensor_lidar", "channel": "LIDAR_TOP", "modality": "lidar"},
+        {"token": "sensor_cam_front", "channel": "CAM_FRONT", "modality": "camera"},
+    ]
+    tables["calibrated_sensor"] = [
+        {
+            "token": "calib_lidar",
+            "sensor_token": "sensor_lidar",
+            "translation": [0.94, 0.0, 1.84],
+            "rotation": [0.7071, 0.0, 0.0, -0.7071],
+            "camera_intrinsic": [],
+        },
+        {
+            "token": "calib_cam_front",
+            "sensor_token": "sensor_cam_front",
+            "translation": [1.70, 0.0, 1.51],
+            "rotation": [0.5, -0.5, 0.5, -0.5],
+            "camera_intrinsic": [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]],
+        },
+    ]
+    tables["category"] = [
+        {"token": "cat_car", "name": "vehicle.car", "description": ""},
+        {"token": "cat_barrier", "name": "movable_object.barrier", "description": ""},
+    ]
+    tables["visibility"] = [{"token": "4", "level": "v80-100", "description": ""}]
+    names = _nuscenes_scene_names(len(samples))
+    tokens = []
+    for number, (sample, name) in enumerate(zip(samples, names, strict=True)):
+        frame = np.array([MAP_ORIGIN[0] + SAMPLE_SPACING_M * number, MAP_ORIGIN[1], MAP_HEADING])
+        prefix = f"s{number:04d}"
+        log_token, scene_token = f"{prefix}_log", f"{prefix}_scene"
+        tables["log"].append(
+            {
+                "token": log_token,
+                "logfile": name,
+                "vehicle": "procedural",
+                "date_captured": "2026-12-16",
+                "location": "singapore-onenorth",
+            }
+        )
+        tables["map"].append(
+            {
+                "token": f"{prefix}_map",
+                "log_tokens": [log_token],
+                "category": "semantic_prior",
+                "filename": f"maps/{prefix}.png",
+            }
+        )
+        sample_tokens = [f"{prefix}_k{k:02d}" for k in range(len(KEYFRAME_TIMES_S))]
+        images = sample.camera.frames(KEYFRAME_TIMES_S, None, *image_size)
+        agents = sample.agents
+        annotation_tokens: dict[str, list[str]] = {}
+        for k, (t, token) in enumerate(zip(KEYFRAME_TIMES_S, sample_tokens, strict=True)):
+            step = time_index(t)
+            timestamp = 1_600_000_000_000_000 + int(round(t * 1e6))
+            tables["sample"].append(
+                {
+                    "token": token,
+                    "timestamp": timestamp,
+                    "scene_token": scene_token,
+                    "prev": sample_tokens[k - 1] if k else "",
+                    "next": sample_tokens[k + 1] if k + 1 < len(sample_tokens) else "",
+                }
+            )
+            ego = poses_to_global(sample.ego_poses[step][None], frame)[0]
+            pose_token = f"{token}_ego"
+            tables["ego_pose"].append(
+                {
+                    "token": pose_token,
+                    "timestamp": timestamp,
+                    "rotation": _quaternion(float(ego[2])),
+                    "translation": [float(ego[0]), float(ego[1]), 0.0],
+                }
+            )
+            filename = f"samples/CAM_FRONT/{name}__CAM_FRONT__{timestamp}.jpg"
+            path = root / filename
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), images[k][..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            for channel, calib, fmt, file in (
+                ("lidar", "calib_lidar", "pcd", f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{timestamp}.pcd.bin"),
+                ("cam", "calib_cam_front", "jpg", filename),
+            ):
+                tables["sample_data"].append(
+                    {
+                        "token": f"{token}_{channel}",
+                        "sample_token": token,
+                        "ego_pose_token": pose_token,
+                        "calibrated_sensor_token": calib,
+                        "timestamp": timestamp,
+                        "fileformat": fmt,
+                        "is_key_frame": True,
+                        "height": image_size[0] if channel == "cam" else 0,
+                        "width": image_size[1] if channel == "cam" else 0,
+                        "filename": file,
+                        "prev": "",
+                        "next": "",
+                    }
+                )
+            visible = np.ones(len(agents), dtype=bool) if agents.valid is None else agents.valid[:, step]
+            for a in np.flatnonzero(visible):
+                world = poses_to_global(agents.poses[a, step][None], frame)[0]
+                ann = f"{token}_a{a:03d}"
+                annotation_tokens.setdefault(agents.ids[a], []).append(ann)
+                length, width, height = (float(v) for v in agents.sizes[a])
+                tables["sample_annotation"].append(
+                    {
+                        "token": ann,
+                        "sample_token": token,
+                        "instance_token": f"{prefix}_{agents.ids[a]}",
+                        "visibility_token": "4",
+                        "attribute_tokens": [],
+                        "translation": [float(world[0]), float(world[1]), height / 2],
+                        "size": [width, length, height],
+                        "rotation": _quaternion(float(world[2])),
+                        "prev": "",
+                        "next": "",
+                        "num_lidar_pts": 10,
+                        "num_radar_pts": 0,
+                    }
+                )
+        by_token = {row["token"]: row for row in tables["sample_annotation"]}
+        for agent_id, chain in annotation_tokens.items():
+            for i, ann in enumerate(chain):
+                by_token[ann]["prev"] = chain[i - 1] if i else ""
+                by_token[ann]["next"] = chain[i + 1] if i + 1 < len(chain) else ""
+            kind = agents.kinds[agents.ids.index(agent_id)]
+            tables["instance"].append(
+                {
+                    "token": f"{prefix}_{agent_id}",
+                    "category_token": "cat_barrier" if kind == "static" else "cat_car",
+                    "nbr_annotations": len(chain),
+                    "first_annotation_token": chain[0],
+                    "last_annotation_token": chain[-1],
+                }
+            )
+        tables["scene"].append(
+            {
+                "token": scene_token,
+                "log_token": log_token,
+                "nbr_samples": len(sample_tokens),
+                "first_sample_token": sample_tokens[0],
+                "last_sample_token": sample_tokens[-1],
+                "name": name,
+                "description": sample.kind,
+            }
+        )
+        tokens.append(sample_tokens[CURRENT_KEYFRAME])
+    out = root / version
+    out.mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.items():
+        (out / f"{name}.json").write_text(json.dumps(rows))
     return tokens

@@ -23,7 +23,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from model.data.generate import ProceduralDataset, make_sample
+from model.data.nuplan_map import MissingMapError
+from model.data.nuscenes import NuScenesDataset
+from model.data.openscene import OpenSceneDataset
 from model.data.sample import DrivingSample
+from model.evaluation.anchors import expert_trajectories as procedural_experts
+from model.evaluation.anchors import fit_anchors, train_anchors
 
 
 class SampleSource(Protocol):
@@ -105,15 +111,9 @@ def open_split(data: DataSpec | str | None, split: str, size: int | None = None)
     spec = as_spec(data)
     spec.check_split(split)
     if spec.kind == "procedural":
-        from model.data.generate import ProceduralDataset
-
         return ProceduralDataset(split, size or 1_000_000)
     if spec.kind == "navsim":
-        from model.data.openscene import OpenSceneDataset
-
         return OpenSceneDataset(Path(spec.root or "."), split)
-    from model.data.nuscenes import NuScenesDataset
-
     return NuScenesDataset(Path(spec.root or "."), split)
 
 
@@ -124,8 +124,6 @@ def sample_at(data: DataSpec | str | None, split: str, index: int) -> DrivingSam
     """``open_split(data, split)[index]``, the split opened once per process."""
     spec = as_spec(data)
     if spec.kind == "procedural":
-        from model.data.generate import make_sample
-
         return make_sample(split, index)
     key = (str(spec), split)
     if key not in _OPEN:
@@ -160,8 +158,6 @@ def load_samples(
     """The first ``count`` samples of ``split`` (all of a real split when None), with a progress bar;
     a real sample that fails to load (an undecodable image, a broken map crop) is skipped and counted."""
     from tqdm import tqdm
-
-    from model.data.nuplan_map import MissingMapError
 
     spec = as_spec(data)
     size = split_size(spec, split, count)
@@ -205,9 +201,7 @@ def expert_trajectories(data: DataSpec | str | None, split: str, count: int) -> 
     """(N, 8, 3) expert plans of the first ``count`` samples (at most the split's size)."""
     spec = as_spec(data)
     if spec.kind == "procedural":
-        from model.evaluation.anchors import expert_trajectories as procedural
-
-        return procedural(split, count)
+        return procedural_experts(split, count)
     source = sample_source(spec, split)
     size = min(count, len(source))
     light = getattr(source, "expert_trajectory", None)
@@ -219,8 +213,6 @@ def data_anchors(
 ) -> np.ndarray:
     """The anchor vocabulary: procedural, the benchmark's (``train_anchors``); a real source, the
     k-means of its own ``split`` experts (the paper's vocabulary is k-means over navtrain), cached."""
-    from model.evaluation.anchors import fit_anchors, train_anchors
-
     spec = as_spec(data)
     if spec.kind == "procedural":
         return train_anchors(num_samples, num_anchors, cache_dir=cache_dir)

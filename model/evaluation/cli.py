@@ -86,6 +86,22 @@ def register(cli: CommandLine) -> None:
     plan.add_argument("--anchors-cache-dir", default="var/cache")
     _add_report_arguments(plan)
 
+    open_loop = cli.add_command(
+        "open-loop",
+        "nuScenes-style open-loop L2 (1/2/3 s) and collision rate of a checkpoint's plan and the baselines "
+        "(SparseDrive protocol, ST-P3/VAD averaging) on nuScenes, NAVSIM or procedural samples",
+        _eval_open_loop,
+        group="eval",
+    )
+    from model.data.sources import add_data_argument
+
+    add_data_argument(open_loop)
+    open_loop.add_argument("--split", default=None, help="default: val (nuscenes), navtest, test")
+    open_loop.add_argument(
+        "--samples", type=_positive, default=None, help="samples (default 300; a real split: all)"
+    )
+    _add_report_arguments(open_loop)
+
     world = cli.add_command(
         "world-model",
         "world model vs the renderer's true future: PSNR/SSIM per frame and FID/FVD (not checked against "
@@ -461,6 +477,57 @@ def _eval_plan(args: argparse.Namespace) -> int:
             )
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
     return 0
+
+
+def _eval_open_loop(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.openscene import DataLayoutError
+    from model.data.sources import DEFAULT_TEST_SPLIT, describe, load_samples
+    from model.evaluation.open_loop import baseline_functions, evaluate_open_loop, format_open_loop
+    from model.evaluation.plan import plan_function
+    from model.worlddrive import WorldDrive
+
+    args.split = args.split or DEFAULT_TEST_SPLIT[args.data.kind]
+    try:
+        count = args.samples or (300 if args.data.kind == "procedural" else None)
+        samples = load_samples(args.data, args.split, count)
+    except (ValueError, DataLayoutError) as error:
+        print(error, file=sys.stderr)
+        return 2
+    if not samples:
+        print(f"{args.data} {args.split}: no samples", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    model.eval()
+    planners = {
+        "worlddrive: planner": _ignore_samples(plan_function(model, 1)),
+        f"worlddrive: rewarder top-{model.config.topk}": _ignore_samples(
+            plan_function(model, model.config.topk)
+        ),
+        **baseline_functions(),
+    }
+    results = evaluate_open_loop(planners, samples)
+    out = {
+        "data": str(args.data),
+        "split": args.split,
+        "samples": len(samples),
+        "checkpoint": args.checkpoint,
+        "protocol": "SparseDrive planning_eval, ST-P3/VAD averaging",
+        "planners": results,
+    }
+    _write_json(out, args.json_out)
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(format_open_loop(results, f"{describe(args.data, args.split)}, {len(samples)} samples, open loop"))
+    return 0
+
+
+def _ignore_samples(plan):
+    return lambda inputs, samples: plan(inputs)
 
 
 def _eval_world_model(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import TYPE_CHECKING
 
 from model.evaluation.cli import DEFAULT_CHECKPOINT
@@ -198,10 +199,25 @@ def _options(args: argparse.Namespace, **overrides):
     return PhaseOptions(**values)
 
 
+def _refuse_unscoreable(args: argparse.Namespace) -> bool:
+    """nuScenes has raster maps only: the planner's per-anchor PDM targets cannot be computed."""
+    if args.data.scoreable:
+        return False
+    print(
+        f"--data {args.data}: training needs the PDM targets of every anchor, hence a vector map; "
+        "train on procedural or navsim:ROOT data (nuScenes samples are for `worlddrive eval open-loop`)",
+        file=sys.stderr,
+    )
+    return True
+
+
 def _train_phase(phase: str):
     def handler(args: argparse.Namespace) -> int:
         from model.training.curriculum import run_phase, set_threads
         from model.training.distributed import is_main_process
+
+        if _refuse_unscoreable(args):
+            return 2
 
         set_threads(args.threads)
         summary = run_phase(phase, _options(args))
@@ -217,6 +233,8 @@ def _train_all(args: argparse.Namespace) -> int:
     from model.training.curriculum import CurriculumPlan, run_curriculum, set_threads
     from model.training.distributed import is_main_process
 
+    if _refuse_unscoreable(args):
+        return 2
     set_threads(args.threads)
     lr = {phase: schedule.lr for phase, schedule in phase_defaults().items()}
     plan = CurriculumPlan(

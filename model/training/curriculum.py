@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.data.sources import DEFAULT_TRAIN_SPLIT, as_spec, data_anchors
 from model.evaluation.anchors import train_anchors
 from model.presets import get_config
 from model.rewarder import FutureAwareRewarder
@@ -77,8 +78,6 @@ class PhaseOptions:
 
     @property
     def train_split(self) -> str:
-        from model.data.sources import DEFAULT_TRAIN_SPLIT, as_spec
-
         return self.split or DEFAULT_TRAIN_SPLIT[as_spec(self.data).kind]
 
     def train_config(self) -> TrainConfig:
@@ -97,8 +96,6 @@ def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
     """The benchmark's 256 k-means anchors (``model.evaluation.anchors.train_anchors``, cached); for
     real data the k-means of its training split's experts (``model.data.sources.data_anchors``)."""
     if options.data != "procedural":
-        from model.data.sources import data_anchors
-
         return data_anchors(
             options.data,
             options.train_split,

@@ -31,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from model.data.generate import make_sample, split_seed
+from model.data.sources import as_spec, sample_at, split_size
 from model.evaluation.anchors import anchor_targets, counterfactual_anchor
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES, NUM_POSES, SIM_KEYS
 
@@ -82,8 +83,6 @@ def render_sample(
     Logged camera frames cannot be re-rendered along another trajectory: for a real source
     (``data`` other than procedural) the counterfactual row is the expert and its logged future.
     """
-    from model.data.sources import sample_at
-
     sample = make_sample(split, index) if data == "procedural" else sample_at(data, split, index)
     expert = sample.expert_trajectory.astype(np.float32)
     anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
@@ -154,8 +153,6 @@ def cache_directory(base: str | Path, spec: CacheSpec) -> Path:
     """The directory of a spec under ``base`` (name carries split, size, count and vocabulary)."""
     name = f"{spec.split}-{spec.count}-{spec.height}x{spec.width}-a{spec.num_anchors}-{spec.anchors_sha1}"
     if spec.data != "procedural":
-        from model.data.sources import as_spec
-
         name = f"{as_spec(spec.data).key}-{Path(spec.split).stem}-{name.split('-', 1)[1]}"
     return Path(base) / name
 
@@ -172,8 +169,6 @@ def build_frame_cache(
 ) -> FrameCache:
     """Build (or finish building) the cache of ``split[0:count]`` of ``data`` and open it (a real split:
     at most all its samples). Idempotent."""
-    from model.data.sources import split_size
-
     anchors = np.asarray(anchors, dtype=np.float32)
     data = str(data)
     count = split_size(data, split, count)

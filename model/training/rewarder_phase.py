@@ -26,6 +26,7 @@ import torch
 from tqdm import tqdm
 
 from model.data.generate import make_sample
+from model.data.sources import sample_at
 from model.evaluation.pdm import PDMScorer
 from model.planner import select_top_k
 from model.rewarder import alignment_loss, reward_loss
@@ -77,8 +78,6 @@ def _init_scorer(split: str, data: str = "procedural") -> None:
 
 
 def _score_pool(job: tuple[int, np.ndarray]) -> np.ndarray:
-    from model.data.sources import sample_at
-
     index, trajectories = job
     data = _SCORER_STATE.get("data", "procedural")
     split = _SCORER_STATE["split"]
