@@ -16,7 +16,8 @@ A sample is every key frame with 3 key frames before it and at least 6 after it 
 open-loop protocol's 3 s of ground truth). The ego pose of a key frame is the ``ego_pose`` of its
 LIDAR_TOP ``sample_data`` (x forward, y left); the timeline, agents and expert trajectory are built
 as for OpenScene (``model.data.openscene``: keyframes linearly interpolated to 10 Hz): agents are
-the ``sample_annotation`` boxes matched by ``instance_token``, their velocity the devkit's
+the ``sample_annotation`` boxes with at least one LiDAR or radar point (mmdet3d's
+``valid_flag``, SparseDrive's ground truth) matched by ``instance_token``, their velocity the devkit's
 ``box_velocity`` (centre difference of the neighbouring annotations), ``movable_object.*`` and
 ``static_object.*`` static. The expert's 7th and 8th poses (3.5, 4 s) are extrapolated at constant
 velocity when the scene ends before them. The ego status comes from the poses (backward
@@ -235,7 +236,12 @@ class NuScenesDataset:
         return (np.asarray(last["translation"][:2]) - np.asarray(first["translation"][:2])) / dt
 
     def _boxes(self, sample: dict, time: float, origin: np.ndarray) -> KeyframeBoxes:
-        rows = self.annotations.get(sample["token"], [])
+        # mmdet3d's valid_flag, as SparseDrive's ground truth: at least one LiDAR or radar point
+        rows = [
+            r
+            for r in self.annotations.get(sample["token"], [])
+            if int(r.get("num_lidar_pts", 1)) + int(r.get("num_radar_pts", 0)) > 0
+        ]
         world = np.array([[*r["translation"][:2], _quaternion_yaw(r["rotation"])] for r in rows]).reshape(
             -1, 3
         )

@@ -407,9 +407,12 @@ def _eval_plan(args: argparse.Namespace) -> int:
     top_ks = args.top_k or ([] if epdms else [1, 3, 5, 10])
     evaluations = []
     served_k = None
+    model_anchors = None
     for name, path in checkpoints.items():
         model = WorldDrive.from_pretrained(path)
-        served_k = model.config.topk if served_k is None else served_k
+        if served_k is None:  # the first (main) checkpoint
+            served_k = model.config.topk
+            model_anchors = model.vocabulary.anchors.astype("float64")
         ks = tuple(sorted({*top_ks, served_k}))
         if epdms:
             evaluation = evaluate_model_epdms(
@@ -420,7 +423,11 @@ def _eval_plan(args: argparse.Namespace) -> int:
         evaluations.append(evaluation)
     baselines: Sequence[PlannerReport] = []
     if not args.no_baselines:
-        anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        if args.data.kind == "procedural":
+            anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        else:  # real data: the vocabulary the checkpoint was trained with (k-means of its train split)
+            assert model_anchors is not None
+            anchors = model_anchors
         if epdms:
             baselines = evaluate_baselines_epdms(anchors, samples, reactive=reactive, two_stage=two_stage)
         else:
