@@ -151,6 +151,7 @@ class OpenSceneDataset:
     split: str
     map_radius_m: float = 150.0
     check_images: bool = True
+    progress: bool = True
     refs: list[SceneRef] = field(default_factory=list)
     skipped: Counter = field(default_factory=Counter)
 
@@ -182,7 +183,9 @@ class OpenSceneDataset:
         if sf.log_names is not None:
             wanted = set(sf.log_names)
             logs = [p for p in logs if p.stem in wanted]
-        for path in logs:
+        from tqdm import tqdm
+
+        for path in tqdm(logs, desc=f"index {self.split}", disable=not self.progress or len(logs) < 20):
             frames = self._read_log(path.stem)
             if frames is None:
                 continue
@@ -407,7 +410,7 @@ def _keyframe_boxes(frame: dict, time: float, origin: np.ndarray) -> KeyframeBox
 
 
 def _traffic_lights(
-    window: list[dict], times: np.ndarray, nuplan: NuPlanMap, origin: np.ndarray
+    window: list[dict], times: np.ndarray, nuplan: NuPlanMap, origin: np.ndarray, radius: float = 150.0
 ) -> TrafficLights | None:
     """Lane connectors named in the keyframes' ``traffic_lights``: a stop box over each connector's
     first ``STOP_BOX_M`` (its entry, where NAVSIM's red-light pseudo-object starts), red while listed
@@ -417,7 +420,8 @@ def _traffic_lights(
     for frame, t in zip(window, times, strict=True):
         for entry in frame.get("traffic_lights") or []:
             connector, is_red = str(entry[0]), bool(entry[1])
-            if f"c{connector}" not in nuplan.lanes:
+            lane = nuplan.lanes.get(f"c{connector}")
+            if lane is None or np.hypot(*(lane.baseline[0] - origin[:2])) > radius:
                 continue
             row = states.setdefault(connector, np.full(len(grid), GREEN, dtype=np.int8))
             row[grid >= t - 1e-6] = RED if is_red else GREEN
@@ -530,7 +534,7 @@ def build_sample(
         raise MapFormatError(f"log {current.get('log_name')}: frame {current['token']} has no map_location")
     nuplan = maps.get(str(location))
     road_map = nuplan.crop(origin, {str(r) for r in current.get("roadblock_ids") or []}, map_radius_m)
-    lights = _traffic_lights(window, times, nuplan, origin)
+    lights = _traffic_lights(window, times, nuplan, origin, map_radius_m)
     reference, progress = pdm_closed_reference(road_map, agents, status, road_map.extra["speed_limit"])
     paths = {}
     for frame, t in zip(window, times, strict=True):

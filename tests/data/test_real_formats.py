@@ -120,6 +120,35 @@ def test_map_reader(exported):
     assert road_map.drivable_area.contains(__import__("shapely").Point(0.0, 0.0))
 
 
+def test_red_lane_connectors_are_traffic_lights(exported, tmp_path):
+    """``traffic_lights`` (lane connector id, is_red) become stop boxes at the connectors' entries: a
+    turning expert that enters its red connector fails TLC, standing still passes."""
+    root = _copy(exported[0], tmp_path / "lights")
+    nuplan = NuPlanMap(root / "maps" / "us-nv-las-vegas-strip" / "9.15.1915" / "map.gpkg")
+    connectors = [lane.fid for lane in nuplan.lanes.values() if lane.connector]
+    for log in (root / "navsim_logs" / "test").glob("*.pkl"):
+        with open(log, "rb") as handle:
+            frames = pickle.load(handle)
+        for frame in frames:
+            frame["traffic_lights"] = [(int(c), True) for c in connectors]
+        with open(log, "wb") as handle:
+            pickle.dump(frames, handle)
+    scorer = PDMScorer(replace(EPDMS_CONFIG, human_penalty_filter=False))
+    dataset = OpenSceneDataset(root, "test")
+    failed = 0
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        if sample.road_map is not None and sample.road_map.kind == "nuplan" and sample.traffic_lights is None:
+            assert not any(lane.lane_id.startswith("rbc") for lane in sample.road_map.lanes)
+            continue
+        assert sample.traffic_lights is not None and len(sample.traffic_lights) == 1  # its own connector only
+        assert sample.traffic_lights.red.all()
+        result = scorer.score(np.stack([sample.expert_trajectory, np.zeros((8, 3))]), sample.scorer_context())
+        assert result.extended is not None and result.extended.tlc[1] == 1.0
+        failed += int(result.extended.tlc[0] == 0.0)
+    assert failed >= 1
+
+
 # ---- error cases
 
 
