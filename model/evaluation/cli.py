@@ -93,7 +93,7 @@ def register(cli: CommandLine) -> None:
         _eval_open_loop,
         group="eval",
     )
-    from model.data.sources import add_data_argument
+    from model.data.data_spec import add_data_argument
 
     add_data_argument(open_loop)
     open_loop.add_argument("--split", default=None, help="default: val (nuscenes), navtest, test")
@@ -340,7 +340,7 @@ def _bench_data(args: argparse.Namespace) -> int:
 def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
     """``--split``, ``--metric``, ``--traffic`` and ``--stages``: how a planner is scored (shared by
     ``eval baselines`` and ``eval plan``; resolve them with :func:`model.evaluation.epdms.epdms_mode`)."""
-    from model.data.sources import add_data_argument
+    from model.data.data_spec import add_data_argument
 
     add_data_argument(parser)
     parser.add_argument(

@@ -81,7 +81,7 @@ def _crop(text: str) -> tuple[int, int]:
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    from model.data.sources import add_data_argument
+    from model.data.data_spec import add_data_argument
 
     add_data_argument(parser)
     parser.add_argument(
