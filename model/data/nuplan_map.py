@@ -323,11 +323,6 @@ class NuPlanMap:
         box = shapely.box(x - radius, y - radius, x + radius, y + radius)
         return [self._lane_keys[i] for i in self._lane_tree.query(box)]
 
-    def lane_key(self, lane_id: str) -> str:
-        """``rb..._lane<fid>`` / ``rbc..._lc<fid>`` -> the key of ``lanes``."""
-        prefix, _, fid = lane_id.rpartition("_")
-        return ("c" + fid[2:]) if fid.startswith("lc") else ("l" + fid[4:])
-
     def route_lane_sequence(
         self, origin: np.ndarray, route_roadblocks: set[str], ahead_m: float = 300.0, behind_m: float = 100.0
     ) -> list[str]:

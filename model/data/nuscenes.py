@@ -36,7 +36,6 @@ import logging
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -313,10 +312,6 @@ class NuScenesDataset:
     def expert_trajectory(self, index: int) -> np.ndarray:
         return self[index].expert_trajectory
 
-    def future_mask(self, index: int) -> np.ndarray:
-        """(6,) which of the 0.5 .. 3 s ground-truth steps are logged (always all, by construction)."""
-        return np.ones(MIN_FUTURE, dtype=bool)
-
 
 def _plan(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """(8, 3) poses at 0.5 .. 4 s; past the last key frame at its last velocity."""
@@ -329,7 +324,3 @@ def _plan(times: np.ndarray, poses: np.ndarray) -> np.ndarray:
             step = (poses[-1] - poses[-2]) / max(times[-1] - times[-2], 1e-3)
             out.append(list(poses[-1] + step * (t - last_t)))
     return np.asarray(out, dtype=np.float64)
-
-
-def load_json_rows(path: Path) -> list[dict[str, Any]]:
-    return json.loads(Path(path).read_text())

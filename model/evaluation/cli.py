@@ -224,6 +224,7 @@ def _baselines(args: argparse.Namespace) -> int:
         reports = evaluate(baseline_planners(anchors), samples)
     if args.json:
         out = {
+            "data": str(args.data),
             "split": args.split,
             "metric": args.metric,
             "traffic": traffic,
