@@ -292,6 +292,19 @@ class CorruptImageError(ValueError):
     """A JPEG that cannot be decoded."""
 
 
+def history_decodes(sample: DrivingSample) -> bool:
+    """Whether the sample's history frames decode (at 1/8 scale, libjpeg's fast path): a JPEG whose
+    markers are intact but whose data is not."""
+    paths = getattr(sample.camera, "paths_by_time", None)
+    if paths is None:
+        return True
+    for t in HISTORY_TIMES_S:
+        path = paths.get(round(float(t), 3))
+        if path is None or cv2.imread(str(path), cv2.IMREAD_REDUCED_COLOR_8) is None:
+            return False
+    return True
+
+
 class LoggedCamera:
     """``FrameSource`` over the scene's CAM_F0 JPEGs (logged poses only), authors' preprocessing."""
 

@@ -33,7 +33,7 @@ from model.data.data_spec import (
 from model.data.generate import ProceduralDataset, make_sample
 from model.data.nuplan_map import MissingMapError
 from model.data.nuscenes import NuScenesDataset
-from model.data.openscene import OpenSceneDataset
+from model.data.openscene import OpenSceneDataset, history_decodes
 from model.data.sample import DrivingSample
 from model.evaluation.anchors import expert_trajectories as procedural_experts
 from model.evaluation.anchors import fit_anchors, train_anchors
@@ -116,20 +116,21 @@ def load_samples(
     data: DataSpec | str | None, split: str, count: int | None, progress: bool = True
 ) -> list[DrivingSample]:
     """The first ``count`` samples of ``split`` (all of a real split when None), with a progress bar;
-    a real sample that fails to load (an undecodable image, a broken map crop) is skipped and counted."""
+    a real sample that fails to load (a broken map crop) or whose history JPEGs do not decode is
+    skipped and counted (stderr)."""
     from tqdm import tqdm
 
     spec = as_spec(data)
     size = split_size(spec, split, count)
     source = sample_source(spec, split)
     samples = []
-    failed = 0
+    failed = undecodable = 0
     for index in tqdm(range(size), desc=f"load {split}", disable=not progress or spec.kind == "procedural"):
         if spec.kind == "procedural":
             samples.append(source[index])
             continue
         try:
-            samples.append(source[index])
+            sample = source[index]
         except MissingMapError:
             raise
         except (ValueError, KeyError, IndexError) as error:
@@ -137,9 +138,16 @@ def load_samples(
             import logging
 
             logging.getLogger(__name__).warning("%s %s[%d] skipped: %s", spec, split, index, error)
+            continue
+        if not history_decodes(sample):
+            undecodable += 1
+            continue
+        samples.append(sample)
     skipped = dict(getattr(source, "skipped", {}) or {})
     if failed:
         skipped["failed to load"] = failed
+    if undecodable:
+        skipped["undecodable history JPEG"] = undecodable
     if skipped and progress:
         import sys
 

@@ -207,6 +207,21 @@ def test_corrupt_pickle_and_jpeg_are_skipped_with_a_count(exported, tmp_path):
     assert dataset.skipped == {"corrupt log pickle": 1, "missing or truncated CAM_F0 JPEG": 1}
 
 
+def test_undecodable_jpeg_is_skipped_when_loading(exported, tmp_path, capsys):
+    """Markers intact, data garbage: indexing keeps the scene, loading for evaluation skips it."""
+    from model.data.sources import load_samples
+
+    root = _copy(exported[0], tmp_path / "copy")
+    logs = sorted((root / "navsim_logs" / "test").glob("*.pkl"))
+    with open(logs[0], "rb") as handle:
+        frames = pickle.load(handle)
+    jpeg = root / "sensor_blobs" / "test" / frames[2]["cams"]["CAM_F0"]["data_path"]  # a history frame
+    jpeg.write_bytes(b"\xff\xd8" + b"\x00" * 500 + b"\xff\xd9")
+    samples = load_samples(f"navsim:{root}", "test", None)
+    assert len(samples) == COUNT - 1
+    assert "skipped 1 (undecodable history JPEG)" in capsys.readouterr().err
+
+
 def test_log_without_map(exported, tmp_path):
     root = _copy(exported[0], tmp_path / "copy")
     import shutil
