@@ -39,7 +39,9 @@ def register(cli: CommandLine) -> None:
         _baselines,
         group="eval",
     )
-    parser.add_argument("--samples", type=_positive, default=500, help="samples to score (default 500)")
+    parser.add_argument(
+        "--samples", type=_positive, default=None, help="samples to score (default 500; a real split: all)"
+    )
     add_scoring_arguments(parser)
     parser.add_argument(
         "--vocabulary-samples",
@@ -60,7 +62,9 @@ def register(cli: CommandLine) -> None:
         _eval_plan,
         group="eval",
     )
-    plan.add_argument("--samples", type=_positive, default=300, help="test samples (default 300)")
+    plan.add_argument(
+        "--samples", type=_positive, default=None, help="test samples (default 300; a real split: all)"
+    )
     add_scoring_arguments(plan)
     plan.add_argument(
         "--top-k",
@@ -81,6 +85,22 @@ def register(cli: CommandLine) -> None:
     plan.add_argument("--vocabulary-samples", type=_positive, default=4096)
     plan.add_argument("--anchors-cache-dir", default="var/cache")
     _add_report_arguments(plan)
+
+    open_loop = cli.add_command(
+        "open-loop",
+        "nuScenes-style open-loop L2 (1/2/3 s) and collision rate of a checkpoint's plan and the baselines "
+        "(SparseDrive protocol, ST-P3/VAD averaging) on nuScenes, NAVSIM or procedural samples",
+        _eval_open_loop,
+        group="eval",
+    )
+    from model.data.data_spec import add_data_argument
+
+    add_data_argument(open_loop)
+    open_loop.add_argument("--split", default=None, help="default: val (nuscenes), navtest, test")
+    open_loop.add_argument(
+        "--samples", type=_positive, default=None, help="samples (default 300; a real split: all)"
+    )
+    _add_report_arguments(open_loop)
 
     world = cli.add_command(
         "world-model",
@@ -147,16 +167,42 @@ def _add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json-out", default=None, help="also write the JSON report to this file")
 
 
+def _scored_samples(args: argparse.Namespace, procedural_count: int) -> list:
+    """The samples ``--data`` / ``--split`` / ``--samples`` name (``model.data.sources``); sets
+    ``args.split`` to the source's default test split when not given. Raises ValueError."""
+    from model.data.sources import DEFAULT_TEST_SPLIT, load_samples
+
+    args.split = args.split or DEFAULT_TEST_SPLIT[args.data.kind]
+    if not args.data.scoreable:
+        raise ValueError(
+            f"{args.data.kind} samples have no map: PDM scoring needs --data procedural or navsim"
+        )
+    count = args.samples or (procedural_count if args.data.kind == "procedural" else None)
+    samples = load_samples(args.data, args.split, count)
+    if not samples:
+        raise ValueError(f"{args.data} {args.split}: no samples")
+    return samples
+
+
+def _title(args: argparse.Namespace, count: int) -> str:
+    from model.data.sources import describe
+
+    return f"{describe(args.data, args.split)}, {count} samples"
+
+
 def _baselines(args: argparse.Namespace) -> int:
-    from model.data.generate import iter_split
+    from model.data.openscene import DataLayoutError
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
     from model.evaluation.epdms import epdms_mode, navsim_version
     from model.evaluation.runner import evaluate, format_table
 
     try:
-        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
-    except ValueError as error:
+        traffic, stages = epdms_mode(args.split or "test", args.metric, args.traffic, args.stages)
+        t0 = time.perf_counter()
+        samples = _scored_samples(args, 500)
+        generate_s = time.perf_counter() - t0
+    except (ValueError, DataLayoutError) as error:
         print(error, file=sys.stderr)
         return 2
     t0 = time.perf_counter()
@@ -165,9 +211,6 @@ def _baselines(args: argparse.Namespace) -> int:
         return 2
     anchors = train_anchors(args.vocabulary_samples, args.num_anchors, cache_dir=args.cache_dir)
     vocabulary_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    samples = list(iter_split(args.split, args.samples))
-    generate_s = time.perf_counter() - t0
     columns = None
     reports: Sequence[PlannerReport]
     if args.metric == "epdms":
@@ -181,6 +224,7 @@ def _baselines(args: argparse.Namespace) -> int:
         reports = evaluate(baseline_planners(anchors), samples)
     if args.json:
         out = {
+            "data": str(args.data),
             "split": args.split,
             "metric": args.metric,
             "navsim_version": navsim_version(args.metric),
@@ -203,11 +247,11 @@ def _baselines(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     if columns is None:
-        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+        print(f"{_title(args, len(samples))} (sub-scores and PDMS in %)")
         print(format_table(reports))
     else:
         print(
-            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"{_title(args, len(samples))}, NAVSIM v2 EPDMS "
             f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
         )
         print(format_table(reports, columns))
@@ -298,11 +342,14 @@ def _bench_data(args: argparse.Namespace) -> int:
 def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
     """``--split``, ``--metric``, ``--traffic`` and ``--stages``: how a planner is scored (shared by
     ``eval baselines`` and ``eval plan``; resolve them with :func:`model.evaluation.epdms.epdms_mode`)."""
+    from model.data.data_spec import add_data_argument
+
+    add_data_argument(parser)
     parser.add_argument(
         "--split",
-        choices=("train", "val", "test", "hard"),
-        default="test",
-        help="hard: signalised intersections, reactive traffic, two-stage follow-ups (default test)",
+        default=None,
+        help="procedural: train, val, test or hard (signalised intersections, reactive traffic, two-stage "
+        "follow-ups); navsim: navtest, navtrain, navmini or a navsim_logs directory (default test / navtest)",
     )
     parser.add_argument(
         "--metric",
@@ -328,7 +375,7 @@ def add_scoring_arguments(parser: argparse.ArgumentParser) -> None:
 def _eval_plan(args: argparse.Namespace) -> int:
     import torch
 
-    from model.data.generate import iter_split
+    from model.data.openscene import DataLayoutError
     from model.evaluation.anchors import train_anchors
     from model.evaluation.baselines import baseline_planners
     from model.evaluation.epdms import EPDMS_COLUMNS, epdms_mode, evaluate_baselines_epdms, navsim_version
@@ -344,8 +391,9 @@ def _eval_plan(args: argparse.Namespace) -> int:
     from model.worlddrive import WorldDrive
 
     try:
-        traffic, stages = epdms_mode(args.split, args.metric, args.traffic, args.stages)
-    except ValueError as error:
+        traffic, stages = epdms_mode(args.split or "test", args.metric, args.traffic, args.stages)
+        samples = _scored_samples(args, 300)
+    except (ValueError, DataLayoutError) as error:
         print(error, file=sys.stderr)
         return 2
     epdms = args.metric == "epdms"
@@ -358,13 +406,15 @@ def _eval_plan(args: argparse.Namespace) -> int:
             print(f"--compare expects NAME=CHECKPOINT, got {entry!r}", file=sys.stderr)
             return 2
         checkpoints[name] = path
-    samples = list(iter_split(args.split, args.samples))
     top_ks = args.top_k or ([] if epdms else [1, 3, 5, 10])
     evaluations = []
     served_k = None
+    model_anchors = None
     for name, path in checkpoints.items():
         model = WorldDrive.from_pretrained(path)
-        served_k = model.config.topk if served_k is None else served_k
+        if served_k is None:  # the first (main) checkpoint
+            served_k = model.config.topk
+            model_anchors = model.vocabulary.anchors.astype("float64")
         ks = tuple(sorted({*top_ks, served_k}))
         if epdms:
             evaluation = evaluate_model_epdms(
@@ -375,7 +425,11 @@ def _eval_plan(args: argparse.Namespace) -> int:
         evaluations.append(evaluation)
     baselines: Sequence[PlannerReport] = []
     if not args.no_baselines:
-        anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        if args.data.kind == "procedural":
+            anchors = train_anchors(args.vocabulary_samples, 256, cache_dir=args.anchors_cache_dir)
+        else:  # real data: the vocabulary the checkpoint was trained with (k-means of its train split)
+            assert model_anchors is not None
+            anchors = model_anchors
         if epdms:
             baselines = evaluate_baselines_epdms(anchors, samples, reactive=reactive, two_stage=two_stage)
         else:
@@ -390,6 +444,7 @@ def _eval_plan(args: argparse.Namespace) -> int:
     if baselines and served in means:
         gap = gap_closed(means[served], means["constant_velocity"], means["expert"])
     out = {
+        "data": str(args.data),
         "split": args.split,
         "metric": args.metric,
         "navsim_version": navsim_version(args.metric),
@@ -410,11 +465,11 @@ def _eval_plan(args: argparse.Namespace) -> int:
         return 0
     if epdms:
         print(
-            f"Procedural benchmark, {args.split} split, {len(samples)} samples, NAVSIM v2 EPDMS "
+            f"{_title(args, len(samples))}, NAVSIM v2 EPDMS "
             f"({traffic} traffic, {stages}-stage; sub-scores, EPDMS and v1 PDMS in %)"
         )
     else:
-        print(f"Procedural benchmark, {args.split} split, {len(samples)} samples (sub-scores and PDMS in %)")
+        print(f"{_title(args, len(samples))} (sub-scores and PDMS in %)")
     print(format_reports(reports, EPDMS_COLUMNS if epdms else TABLE_COLUMNS))
     if gap is not None:
         print(
@@ -432,6 +487,57 @@ def _eval_plan(args: argparse.Namespace) -> int:
             )
     print(f"plan {main.plan_seconds:.1f} s, score {main.score_seconds:.1f} s ({args.checkpoint})")
     return 0
+
+
+def _eval_open_loop(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.data.openscene import DataLayoutError
+    from model.data.sources import DEFAULT_TEST_SPLIT, describe, load_samples
+    from model.evaluation.open_loop import baseline_functions, evaluate_open_loop, format_open_loop
+    from model.evaluation.plan import plan_function
+    from model.worlddrive import WorldDrive
+
+    args.split = args.split or DEFAULT_TEST_SPLIT[args.data.kind]
+    try:
+        count = args.samples or (300 if args.data.kind == "procedural" else None)
+        samples = load_samples(args.data, args.split, count)
+    except (ValueError, DataLayoutError) as error:
+        print(error, file=sys.stderr)
+        return 2
+    if not samples:
+        print(f"{args.data} {args.split}: no samples", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    model = WorldDrive.from_pretrained(args.checkpoint)
+    model.eval()
+    planners = {
+        "worlddrive: planner": _ignore_samples(plan_function(model, 1)),
+        f"worlddrive: rewarder top-{model.config.topk}": _ignore_samples(
+            plan_function(model, model.config.topk)
+        ),
+        **baseline_functions(),
+    }
+    results = evaluate_open_loop(planners, samples)
+    out = {
+        "data": str(args.data),
+        "split": args.split,
+        "samples": len(samples),
+        "checkpoint": args.checkpoint,
+        "protocol": "SparseDrive planning_eval, ST-P3/VAD averaging",
+        "planners": results,
+    }
+    _write_json(out, args.json_out)
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(format_open_loop(results, f"{describe(args.data, args.split)}, {len(samples)} samples, open loop"))
+    return 0
+
+
+def _ignore_samples(plan):
+    return lambda inputs, samples: plan(inputs)
 
 
 def _eval_world_model(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import TYPE_CHECKING
 
 from model.evaluation.cli import DEFAULT_CHECKPOINT
@@ -80,6 +81,12 @@ def _crop(text: str) -> tuple[int, int]:
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
+    from model.data.data_spec import add_data_argument
+
+    add_data_argument(parser)
+    parser.add_argument(
+        "--split", default=None, help="training split (default: train, or navtrain for --data navsim:ROOT)"
+    )
     parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
     parser.add_argument("--cache-dir", default="runs/cache", help="frame/latent caches (default runs/cache)")
     parser.add_argument(
@@ -187,14 +194,30 @@ def _options(args: argparse.Namespace, **overrides):
 
     fields = PhaseOptions.__dataclass_fields__
     values = {name: getattr(args, name) for name in fields if hasattr(args, name)}
+    values["data"] = str(values.get("data", "procedural"))
     values.update(overrides)
     return PhaseOptions(**values)
+
+
+def _refuse_unscoreable(args: argparse.Namespace) -> bool:
+    """nuScenes has raster maps only: the planner's per-anchor PDM targets cannot be computed."""
+    if args.data.scoreable:
+        return False
+    print(
+        f"--data {args.data}: training needs the PDM targets of every anchor, hence a vector map; "
+        "train on procedural or navsim:ROOT data (nuScenes samples are for `worlddrive eval open-loop`)",
+        file=sys.stderr,
+    )
+    return True
 
 
 def _train_phase(phase: str):
     def handler(args: argparse.Namespace) -> int:
         from model.training.curriculum import run_phase, set_threads
         from model.training.distributed import is_main_process
+
+        if _refuse_unscoreable(args):
+            return 2
 
         set_threads(args.threads)
         summary = run_phase(phase, _options(args))
@@ -210,6 +233,8 @@ def _train_all(args: argparse.Namespace) -> int:
     from model.training.curriculum import CurriculumPlan, run_curriculum, set_threads
     from model.training.distributed import is_main_process
 
+    if _refuse_unscoreable(args):
+        return 2
     set_threads(args.threads)
     lr = {phase: schedule.lr for phase, schedule in phase_defaults().items()}
     plan = CurriculumPlan(
