@@ -31,19 +31,22 @@ def redis_test_url() -> str:
     return url
 
 
-def unique_prefix() -> str:
-    """A key prefix no other test run uses, so tests share the Redis database safely."""
-    return f"worlddrive-test:{secrets.token_hex(6)}:"
+def unique_prefix(hash_tag: bool = False) -> str:
+    """A key prefix no other test run uses, so tests share the Redis database safely; with
+    ``hash_tag``, as a hash tag (``{worlddrive-test:<hex>}:``: the queue in one cluster slot)."""
+    name = f"worlddrive-test:{secrets.token_hex(6)}"
+    return f"{{{name}}}:" if hash_tag else f"{name}:"
 
 
 def delete_prefix(url: str, prefix: str) -> None:
-    """Delete every key under ``prefix``."""
+    """Delete every key under ``prefix`` (also on a ``redis+cluster://`` one-node test cluster)."""
     import redis
 
-    client = redis.Redis.from_url(url)
-    keys = list(client.scan_iter(match=prefix + "*", count=1000))
-    if keys:
-        client.delete(*keys)
+    from worker.queue.redis_keys import glob_escape
+
+    client = redis.Redis.from_url(url.replace("+cluster", "", 1))
+    for key in list(client.scan_iter(match=glob_escape(prefix) + "*", count=1000)):
+        client.delete(key)  # one at a time: a cluster refuses a DEL across slots
     client.close()
 
 

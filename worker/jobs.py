@@ -5,12 +5,19 @@ expires (its worker died) goes back through ``running -> running`` with a new le
 released on shutdown goes ``running -> queued``. ``expired`` is a succeeded job whose video was
 deleted after the retention period; its record stays, so the video endpoint can answer 410.
 Terminal states never change again, except ``succeeded -> expired``.
+
+Every job has an **owner**: the tenant that created it (``service.tenants``: a configured key name,
+or a keyed hash of a bare key; :data:`ANONYMOUS` when the service runs without keys, and for every
+job written before owners existed). The API shows, lists, streams and cancels a job only for its
+owner, and an ``Idempotency-Key`` is unique per owner, so one tenant can neither see nor replay
+another's jobs. The owner is a name, never a key: the queue stores it in the clear.
 """
 
 from __future__ import annotations
 
 import enum
 import io
+import re
 import secrets
 from dataclasses import dataclass
 
@@ -45,6 +52,28 @@ TRANSITIONS: dict[JobStatus, frozenset[JobStatus]] = {
     JobStatus.CANCELED: frozenset(),
     JobStatus.EXPIRED: frozenset(),
 }
+
+
+# The owner of jobs made without API keys, and of every job stored before jobs had owners.
+ANONYMOUS = "anonymous"
+# What an owner (a tenant name) may be: queue keys and metric labels are built from it, so no ':',
+# braces or spaces, and short.
+OWNER_PATTERN = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
+def check_owner(owner: str) -> str:
+    """``owner`` if it is a valid owner name, else ValueError naming the rule."""
+    if not OWNER_PATTERN.fullmatch(owner):
+        raise ValueError(f"owner {owner!r} must be 1-64 letters, digits or '._-'")
+    return owner
+
+
+class WebhookStatus(enum.StrEnum):
+    """Where a job's completion webhook stands (``None`` on a job without a webhook)."""
+
+    PENDING = "pending"  # not delivered yet: due once the job is terminal, then retried with backoff
+    DELIVERED = "delivered"  # the receiver answered 2xx
+    FAILED = "failed"  # every attempt failed (or the host left the allow-list); no more tries
 
 
 def can_transition(current: JobStatus, target: JobStatus) -> bool:
@@ -142,6 +171,11 @@ class Job:
     reclaims: int = 0
     worker_id: str | None = None  # the worker holding (or last holding) the lease
     request_id: str | None = None  # the X-Request-ID of the POST /simulate that created the job
+    owner: str = ANONYMOUS  # the tenant that created the job (see the module docstring)
+    webhook_url: str | None = None  # called once the job is terminal
+    webhook_status: WebhookStatus | None = None
+    webhook_attempts: int = 0  # deliveries tried so far
+    webhook_error: str | None = None  # why the last delivery failed
 
 
 @dataclass(frozen=True)
@@ -153,3 +187,4 @@ class Lease:
     spec: JobSpec
     attempt: int
     request_id: str | None = None  # the creating request's ID, for the worker's log lines
+    owner: str = ANONYMOUS  # the job's tenant: the Redis backend names its per-tenant keys by it

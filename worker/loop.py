@@ -204,6 +204,7 @@ class SimulationWorker:
             purged = self.queue.purge_expired()
             if purged:
                 log.info("expired %d videos past retention", purged)
+            self.queue.prune_workers()  # stopped workers' consumers (Redis), logged by the queue
 
     # --- one batch ------------------------------------------------------------------------------
 

@@ -144,7 +144,7 @@ def test_corrupt_payload_fails_readably(backend: str, queue: JobQueue) -> None:
     if backend == "sqlite":
         queue._connection().execute("UPDATE jobs SET payload = x'00ff' WHERE id = ?", (job_id,))
     else:
-        queue.redis.hset(queue._key("job", job_id), "payload", b"\x00\xff")
+        queue.redis.hset(queue.keys.job(job_id), "payload", b"\x00\xff")
     report = SimulationWorker(queue, FadeRunner(), "w1").run_once()
     assert report.failed == [job_id]
     job = queue.get(job_id)

@@ -16,11 +16,13 @@ from typing import TYPE_CHECKING
 from worker.queue.base import (
     IdempotencyConflictError,
     JobQueue,
+    OwnerQueueFullError,
     QueueConfig,
     QueueStats,
     QueueUnavailableError,
 )
-from worker.queue.redis import DEFAULT_PREFIX, RedisJobQueue
+from worker.queue.redis import CLUSTER_SCHEMES, RedisJobQueue
+from worker.queue.redis_keys import DEFAULT_PREFIX
 from worker.queue.sqlite import SQLiteJobQueue
 
 if TYPE_CHECKING:  # the settings module stays out of the queue's imports (and of `worlddrive --help`)
@@ -29,6 +31,7 @@ if TYPE_CHECKING:  # the settings module stays out of the queue's imports (and o
 __all__ = [
     "IdempotencyConflictError",
     "JobQueue",
+    "OwnerQueueFullError",
     "QueueConfig",
     "QueueStats",
     "QueueUnavailableError",
@@ -38,7 +41,7 @@ __all__ = [
     "open_queue_from_settings",
 ]
 
-REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
+REDIS_SCHEMES = ("redis://", "rediss://", "unix://", *CLUSTER_SCHEMES)
 
 
 def open_queue(
@@ -48,8 +51,8 @@ def open_queue(
     redis_prefix: str | None = None,
 ) -> JobQueue:
     """The backend named by ``url``: ``redis://`` / ``rediss://`` / ``unix://`` for Redis Streams
-    (keys under ``redis_prefix``), ``sqlite:///path/to/jobs.db`` for a given file, and None or ``""``
-    for SQLite in ``data_dir``."""
+    (keys under ``redis_prefix``), ``redis+cluster://`` / ``rediss+cluster://`` for Redis Cluster,
+    ``sqlite:///path/to/jobs.db`` for a given file, and None or ``""`` for SQLite in ``data_dir``."""
     config = config or QueueConfig()
     if url and url.startswith(REDIS_SCHEMES):
         return RedisJobQueue(url, config, prefix=redis_prefix or DEFAULT_PREFIX)

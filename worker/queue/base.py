@@ -10,7 +10,16 @@ Semantics both backends implement (tests/worker/test_queue.py runs the same suit
   mates down with it more than once;
 - after ``max_attempts`` claims the job fails with ``attempts_exhausted`` instead of running again;
 - cancellation of a queued job is immediate; of a running job it sets ``cancel_requested``, which
-  ``report_progress`` returns to the worker at the next denoising step.
+  ``report_progress`` returns to the worker at the next denoising step;
+- every job has an owner (``worker.jobs.ANONYMOUS`` unless given): ``get``, ``cancel`` and
+  ``read_video`` with ``owner=`` answer only for that owner's jobs (None, as if unknown, for
+  anyone else's), ``list_jobs`` lists one owner's jobs, an idempotency key is unique per owner, and
+  ``submit`` refuses a new job of an owner who already has ``max_owner_queued`` jobs waiting
+  (atomically, so concurrent requests cannot overshoot). ``owner=None`` means any owner: the
+  workers' and operators' view, never the API's;
+- a job submitted with a webhook URL has a pending delivery once it is terminal:
+  ``claim_webhooks`` hands due deliveries to one dispatcher at a time and ``finish_webhook``
+  records the outcome (delivered, retry at a time, or failed).
 """
 
 from __future__ import annotations
@@ -19,7 +28,7 @@ import abc
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from worker.jobs import Job, JobSpec, Lease, SimulationInput
+from worker.jobs import ANONYMOUS, Job, JobSpec, Lease, SimulationInput
 
 
 class QueueUnavailableError(RuntimeError):
@@ -33,6 +42,16 @@ class IdempotencyConflictError(ValueError):
         super().__init__(f"Idempotency-Key {key!r} was already used for job {job_id} with another request")
         self.key = key
         self.job_id = job_id
+
+
+class OwnerQueueFullError(RuntimeError):
+    """The owner already has its cap of queued jobs (the API answers 429)."""
+
+    def __init__(self, owner: str, queued: int, limit: int) -> None:
+        super().__init__(f"{queued} of this tenant's jobs are waiting (at most {limit}); retry later")
+        self.owner = owner
+        self.queued = queued
+        self.limit = limit
 
 
 @dataclass(frozen=True)
@@ -78,26 +97,43 @@ class JobQueue(abc.ABC):
         idempotency_key: str | None = None,
         fingerprint: str = "",
         request_id: str | None = None,
+        *,
+        owner: str = ANONYMOUS,
+        webhook_url: str | None = None,
+        max_owner_queued: int | None = None,
     ) -> tuple[Job, bool]:
-        """Enqueue a job; returns ``(job, created)``. A known key with an equal fingerprint returns the
-        existing job with ``created=False``; with a different fingerprint raises IdempotencyConflictError.
-        ``request_id`` (the creating request's X-Request-ID) is stored with the job."""
+        """Enqueue a job of ``owner``; returns ``(job, created)``. A key the owner used before with an
+        equal fingerprint returns the existing job with ``created=False`` (even at the owner's cap);
+        with a different fingerprint raises IdempotencyConflictError. Keys of other owners never
+        match. With ``max_owner_queued``, an owner with that many queued jobs gets
+        OwnerQueueFullError instead of a new one. ``request_id`` (the creating request's
+        X-Request-ID) and ``webhook_url`` (called once the job is terminal) are stored with the job."""
 
     @abc.abstractmethod
-    def get(self, job_id: str) -> Job | None:
-        """The job (with ``queue_position`` while queued), or None if unknown or purged."""
+    def get(self, job_id: str, *, owner: str | None = None) -> Job | None:
+        """The job (with ``queue_position`` while queued), or None if unknown, purged or, with
+        ``owner``, another owner's."""
 
     @abc.abstractmethod
-    def list_jobs(self, limit: int, cursor: str | None = None) -> tuple[list[Job], str | None]:
-        """Jobs newest first; returns the page and the cursor of the next page (None at the end)."""
+    def list_jobs(
+        self, limit: int, cursor: str | None = None, *, owner: str = ANONYMOUS
+    ) -> tuple[list[Job], str | None]:
+        """``owner``'s jobs newest first; returns the page and the next page's cursor (None at the end)."""
 
     @abc.abstractmethod
-    def cancel(self, job_id: str) -> Job | None:
-        """Cancel now if queued, request cancellation if running, no-op if terminal; None if unknown."""
+    def cancel(self, job_id: str, *, owner: str | None = None) -> Job | None:
+        """Cancel now if queued, request cancellation if running, no-op if terminal; None if unknown
+        (or, with ``owner``, another owner's: then nothing changes)."""
 
     @abc.abstractmethod
-    def read_video(self, job_id: str) -> bytes | None:
-        """The MP4 of a succeeded job, or None once it expired (or if there is none)."""
+    def read_video(self, job_id: str, *, owner: str | None = None) -> bytes | None:
+        """The MP4 of a succeeded job, or None once it expired (or if there is none, or, with
+        ``owner``, the job is another owner's)."""
+
+    @abc.abstractmethod
+    def queued_by_owner(self, owners: Sequence[str]) -> dict[str, int]:
+        """Queued jobs of each of ``owners`` (for the per-tenant gauge; only the owners asked for,
+        so the metric's labels stay the configured tenants)."""
 
     # --- worker side ----------------------------------------------------------------------------
 
@@ -135,11 +171,29 @@ class JobQueue(abc.ABC):
     def mark_canceled(self, lease: Lease) -> bool:
         """Finish a running job whose cancellation was requested."""
 
+    # --- webhooks -------------------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def claim_webhooks(self, now: float, limit: int, hold_s: float) -> list[Job]:
+        """Up to ``limit`` terminal jobs whose webhook is pending and due at ``now``, each held for
+        ``hold_s`` (not due again until then), so that of several dispatchers (API replicas) only
+        one sends a given delivery at a time. ``webhook_attempts`` counts the tries before this one."""
+
+    @abc.abstractmethod
+    def finish_webhook(self, job_id: str, delivered: bool, error: str | None, retry_at: float | None) -> None:
+        """Record one delivery: delivered; or failed, tried again at ``retry_at``; or failed for good
+        (``retry_at`` None). Every call counts one attempt."""
+
     # --- housekeeping ---------------------------------------------------------------------------
 
     @abc.abstractmethod
     def purge_expired(self) -> int:
         """Delete videos past retention (their jobs become ``expired``) and old records; returns the count."""
+
+    def prune_workers(self) -> int:
+        """Forget workers that stopped: those idle beyond the lease and owning no job. Returns how many
+        were removed. Only a backend that keeps per-worker state (Redis consumers) has any."""
+        return 0
 
     @abc.abstractmethod
     def stats(self, preset: str | None = None) -> QueueStats:

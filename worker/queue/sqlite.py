@@ -16,6 +16,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from worker.jobs import (
+    ANONYMOUS,
     ErrorCode,
     Job,
     JobError,
@@ -23,21 +24,29 @@ from worker.jobs import (
     JobStatus,
     Lease,
     SimulationInput,
+    WebhookStatus,
+    check_owner,
     new_job_id,
     new_lease_token,
 )
 from worker.queue.base import (
     IdempotencyConflictError,
     JobQueue,
+    OwnerQueueFullError,
     QueueConfig,
     QueueStats,
     QueueUnavailableError,
 )
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
+# The job table and its indexes as this version writes them (``PRAGMA user_version`` = SCHEMA_VERSION).
+# Version 2 added the owner (idempotency keys became unique per owner, which needs a table rebuild:
+# SQLite cannot drop a column's UNIQUE) and the webhook columns; earlier files are migrated on open.
+SCHEMA_VERSION = 2
+TABLE = """
+CREATE TABLE jobs (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     id TEXT NOT NULL UNIQUE,
+    owner TEXT NOT NULL DEFAULT 'anonymous',
     status TEXT NOT NULL,
     preset TEXT NOT NULL,
     height INTEGER NOT NULL,
@@ -46,7 +55,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     seed INTEGER NOT NULL,
     fps REAL NOT NULL,
     payload BLOB,
-    idempotency_key TEXT UNIQUE,
+    idempotency_key TEXT,
     fingerprint TEXT NOT NULL DEFAULT '',
     created_at REAL NOT NULL,
     started_at REAL,
@@ -63,21 +72,31 @@ CREATE TABLE IF NOT EXISTS jobs (
     error_code TEXT,
     error_message TEXT,
     video_bytes INTEGER,
-    request_id TEXT
-);
-CREATE INDEX IF NOT EXISTS jobs_claim ON jobs (preset, status, seq);
-CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (status, expires_at);
+    request_id TEXT,
+    webhook_url TEXT,
+    webhook_status TEXT,
+    webhook_attempts INTEGER NOT NULL DEFAULT 0,
+    webhook_next_at REAL,
+    webhook_error TEXT,
+    UNIQUE (owner, idempotency_key)
+)
 """
-
-# Columns added after the first release, with their types: _migrate adds them to older job tables.
-ADDED_COLUMNS = {"request_id": "TEXT"}
+INDEXES = (
+    "CREATE INDEX IF NOT EXISTS jobs_claim ON jobs (preset, status, seq)",
+    "CREATE INDEX IF NOT EXISTS jobs_expiry ON jobs (status, expires_at)",
+    "CREATE INDEX IF NOT EXISTS jobs_owner ON jobs (owner, seq)",
+    "CREATE INDEX IF NOT EXISTS jobs_owner_status ON jobs (owner, status)",
+    "CREATE INDEX IF NOT EXISTS jobs_webhooks ON jobs (webhook_next_at) WHERE webhook_status = 'pending'",
+)
 
 _COLUMNS = (
-    "id, status, preset, height, width, steps, seed, fps, created_at, started_at, finished_at, expires_at, "
-    "progress_step, progress_total, attempts, reclaims, cancel_requested, error_code, error_message, "
-    "video_bytes, worker_id, request_id, seq"
+    "id, owner, status, preset, height, width, steps, seed, fps, created_at, started_at, finished_at, "
+    "expires_at, progress_step, progress_total, attempts, reclaims, cancel_requested, error_code, "
+    "error_message, video_bytes, worker_id, request_id, webhook_url, webhook_status, webhook_attempts, "
+    "webhook_error, seq"
 )
 _CLAIMABLE = "(status = 'queued' OR (status = 'running' AND lease_expires_at < :now))"
+_TERMINAL = "('succeeded', 'failed', 'canceled', 'expired')"
 
 
 def _spec(row: sqlite3.Row) -> JobSpec:
@@ -97,23 +116,51 @@ class SQLiteJobQueue(JobQueue):
         self._connections: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
         try:
-            self._connection().executescript(SCHEMA)
-            self._migrate()
+            self._open_schema()
         except sqlite3.Error as error:
             raise QueueUnavailableError(f"cannot create the job table in {self.db_path}: {error}") from error
 
-    def _migrate(self) -> None:
-        """Add the columns that later versions introduced to a job table created by an earlier one."""
-        connection = self._connection()
-        present = {row["name"] for row in connection.execute("PRAGMA table_info(jobs)")}
-        for column, kind in ADDED_COLUMNS.items():
-            if column in present:
-                continue
-            try:
-                connection.execute(f"ALTER TABLE jobs ADD COLUMN {column} {kind}")
-            except sqlite3.OperationalError as error:  # another process opening the file added it first
-                if "duplicate column" not in str(error):
-                    raise
+    def _open_schema(self) -> None:
+        """Create the job table, or bring one written by an earlier version up to SCHEMA_VERSION.
+
+        One ``BEGIN IMMEDIATE`` transaction: of several processes opening the file at once (the API
+        and its workers), the first migrates and the others find the current version. A file of a
+        newer version is refused rather than written in a layout this code does not know."""
+        with self._write() as connection:
+            version = connection.execute("PRAGMA user_version").fetchone()[0]
+            exists = connection.execute(
+                "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'jobs'"
+            ).fetchone()
+            if version > SCHEMA_VERSION:
+                raise QueueUnavailableError(
+                    f"{self.db_path} has job schema version {version}, newer than this code's "
+                    f"{SCHEMA_VERSION}; run the newer worlddrive"
+                )
+            if exists is None:
+                connection.execute(TABLE)
+            elif version < SCHEMA_VERSION:
+                self._rebuild(connection)
+            for statement in INDEXES:
+                connection.execute(statement)
+            connection.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    @staticmethod
+    def _rebuild(connection: sqlite3.Connection) -> None:
+        """Copy an earlier version's job table into the current layout (SQLite's documented way to
+        change constraints: new table, copy, drop, rename). Columns the old table lacks take their
+        defaults: every old job's owner is ``anonymous``, which is who could read it before."""
+        old = [row["name"] for row in connection.execute("PRAGMA table_info(jobs)")]
+        connection.execute(TABLE.replace("CREATE TABLE jobs", "CREATE TABLE jobs_migrating", 1))
+        new = {row["name"] for row in connection.execute("PRAGMA table_info(jobs_migrating)")}
+        columns = ", ".join(name for name in old if name in new)
+        connection.execute(f"INSERT INTO jobs_migrating ({columns}) SELECT {columns} FROM jobs")
+        sequence = connection.execute("SELECT seq FROM sqlite_sequence WHERE name = 'jobs'").fetchone()
+        connection.execute("DROP TABLE jobs")
+        connection.execute("ALTER TABLE jobs_migrating RENAME TO jobs")
+        if sequence is not None:  # keep AUTOINCREMENT past every sequence number ever handed out
+            connection.execute(
+                "UPDATE sqlite_sequence SET seq = MAX(seq, ?) WHERE name = 'jobs'", (sequence["seq"],)
+            )
 
     # --- connections ----------------------------------------------------------------------------
 
@@ -180,6 +227,11 @@ class SQLiteJobQueue(JobQueue):
             video_bytes=row["video_bytes"],
             worker_id=row["worker_id"],
             request_id=row["request_id"],
+            owner=row["owner"],
+            webhook_url=row["webhook_url"],
+            webhook_status=WebhookStatus(row["webhook_status"]) if row["webhook_status"] else None,
+            webhook_attempts=row["webhook_attempts"],
+            webhook_error=row["webhook_error"],
         )
         if status is JobStatus.QUEUED:
             ahead = self._read(
@@ -198,33 +250,44 @@ class SQLiteJobQueue(JobQueue):
         idempotency_key: str | None = None,
         fingerprint: str = "",
         request_id: str | None = None,
+        *,
+        owner: str = ANONYMOUS,
+        webhook_url: str | None = None,
+        max_owner_queued: int | None = None,
     ) -> tuple[Job, bool]:
+        check_owner(owner)
         now = time.time()
         job_id = new_job_id()
+        created = True
         with self._write() as connection:
             if idempotency_key is not None:
                 existing = connection.execute(
-                    "SELECT id, fingerprint, created_at FROM jobs WHERE idempotency_key = ?",
-                    (idempotency_key,),
+                    "SELECT id, fingerprint, created_at FROM jobs WHERE owner = ? AND idempotency_key = ?",
+                    (owner, idempotency_key),
                 ).fetchone()
                 if existing is not None and existing["created_at"] + self.config.idempotency_ttl_s > now:
                     if existing["fingerprint"] != fingerprint:
                         raise IdempotencyConflictError(idempotency_key, existing["id"])
-                    job_id = existing["id"]
-                    created = False
-                else:
-                    if existing is not None:  # the key's window passed: it may be used again
-                        connection.execute(
-                            "UPDATE jobs SET idempotency_key = NULL WHERE id = ?", (existing["id"],)
-                        )
-                    existing = None
-            if idempotency_key is None or existing is None:
+                    job_id, created = existing["id"], False
+                elif existing is not None:  # the key's window passed: it may be used again
+                    connection.execute(
+                        "UPDATE jobs SET idempotency_key = NULL WHERE id = ?", (existing["id"],)
+                    )
+            if created and max_owner_queued is not None:
+                queued = connection.execute(
+                    "SELECT COUNT(*) FROM jobs WHERE owner = ? AND status = 'queued'", (owner,)
+                ).fetchone()[0]
+                if queued >= max_owner_queued:
+                    raise OwnerQueueFullError(owner, int(queued), max_owner_queued)
+            if created:
                 connection.execute(
-                    "INSERT INTO jobs (id, status, preset, height, width, steps, seed, fps, payload, "
-                    "idempotency_key, fingerprint, created_at, progress_total, request_id) "
-                    "VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO jobs (id, owner, status, preset, height, width, steps, seed, fps, payload, "
+                    "idempotency_key, fingerprint, created_at, progress_total, request_id, webhook_url, "
+                    "webhook_status, webhook_next_at) "
+                    "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 0)",
                     (
                         job_id,
+                        owner,
                         spec.preset,
                         spec.height,
                         spec.width,
@@ -237,49 +300,73 @@ class SQLiteJobQueue(JobQueue):
                         now,
                         spec.steps,
                         request_id,
+                        webhook_url,
+                        None if webhook_url is None else WebhookStatus.PENDING.value,
                     ),
                 )
-                created = True
         job = self.get(job_id)
         assert job is not None
         return job, created
 
-    def get(self, job_id: str) -> Job | None:
-        rows = self._read(f"SELECT {_COLUMNS} FROM jobs WHERE id = ?", (job_id,))
+    @staticmethod
+    def _owned(owner: str | None) -> tuple[str, tuple[str, ...]]:
+        """The SQL condition and parameters that restrict a statement to ``owner`` (None: any)."""
+        return ("", ()) if owner is None else (" AND owner = ?", (owner,))
+
+    def get(self, job_id: str, *, owner: str | None = None) -> Job | None:
+        condition, parameters = self._owned(owner)
+        rows = self._read(f"SELECT {_COLUMNS} FROM jobs WHERE id = ?{condition}", (job_id, *parameters))
         return self._job(rows[0], time.time()) if rows else None
 
-    def list_jobs(self, limit: int, cursor: str | None = None) -> tuple[list[Job], str | None]:
+    def list_jobs(
+        self, limit: int, cursor: str | None = None, *, owner: str = ANONYMOUS
+    ) -> tuple[list[Job], str | None]:
         before = int(cursor) if cursor else 2**62
         rows = self._read(
-            f"SELECT {_COLUMNS} FROM jobs WHERE seq < ? ORDER BY seq DESC LIMIT ?", (before, limit + 1)
+            f"SELECT {_COLUMNS} FROM jobs WHERE owner = ? AND seq < ? ORDER BY seq DESC LIMIT ?",
+            (owner, before, limit + 1),
         )
         now = time.time()
         jobs = [self._job(row, now) for row in rows[:limit]]
         next_cursor = str(rows[limit - 1]["seq"]) if len(rows) > limit else None
         return jobs, next_cursor
 
-    def cancel(self, job_id: str) -> Job | None:
+    def cancel(self, job_id: str, *, owner: str | None = None) -> Job | None:
         now = time.time()
+        condition, parameters = self._owned(owner)
         with self._write() as connection:
             connection.execute(
-                "UPDATE jobs SET status = 'canceled', finished_at = :now, expires_at = :expires, "
+                "UPDATE jobs SET status = 'canceled', finished_at = ?, expires_at = ?, "
                 "payload = NULL, error_code = 'canceled', error_message = 'canceled before it started' "
-                "WHERE id = :id AND status = 'queued'",
-                {"id": job_id, "now": now, "expires": now + self.config.retention_s},
+                f"WHERE id = ? AND status = 'queued'{condition}",
+                (now, now + self.config.retention_s, job_id, *parameters),
             )
             connection.execute(
-                "UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND status = 'running'", (job_id,)
+                f"UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND status = 'running'{condition}",
+                (job_id, *parameters),
             )
-        return self.get(job_id)
+        return self.get(job_id, owner=owner)
 
-    def read_video(self, job_id: str) -> bytes | None:
-        job = self.get(job_id)
+    def read_video(self, job_id: str, *, owner: str | None = None) -> bytes | None:
+        job = self.get(job_id, owner=owner)
         if job is None or job.status is not JobStatus.SUCCEEDED:
             return None
         try:
             return self._video_path(job_id).read_bytes()
         except FileNotFoundError:
             return None
+
+    def queued_by_owner(self, owners: Sequence[str]) -> dict[str, int]:
+        counts = dict.fromkeys(owners, 0)
+        if owners:
+            marks = ", ".join("?" for _ in owners)
+            for row in self._read(
+                f"SELECT owner, COUNT(*) FROM jobs WHERE status = 'queued' AND owner IN ({marks}) "
+                "GROUP BY owner",
+                tuple(owners),
+            ):
+                counts[row[0]] = int(row[1])
+        return counts
 
     # --- worker side ----------------------------------------------------------------------------
 
@@ -329,7 +416,9 @@ class SQLiteJobQueue(JobQueue):
                         row["id"],
                     ),
                 )
-                leases.append(Lease(row["id"], token, _spec(row), row["attempts"] + 1, row["request_id"]))
+                leases.append(
+                    Lease(row["id"], token, _spec(row), row["attempts"] + 1, row["request_id"], row["owner"])
+                )
         return leases
 
     def _fail_exhausted(self, connection: sqlite3.Connection, row: sqlite3.Row, now: float) -> None:
@@ -448,6 +537,35 @@ class SQLiteJobQueue(JobQueue):
                 ),
             )
             return bool(cursor.rowcount)
+
+    # --- webhooks -------------------------------------------------------------------------------
+
+    def claim_webhooks(self, now: float, limit: int, hold_s: float) -> list[Job]:
+        with self._write() as connection:
+            rows = connection.execute(
+                f"SELECT {_COLUMNS} FROM jobs WHERE webhook_status = 'pending' AND webhook_next_at <= ? "
+                f"AND status IN {_TERMINAL} ORDER BY webhook_next_at LIMIT ?",
+                (now, limit),
+            ).fetchall()
+            for row in rows:
+                connection.execute(
+                    "UPDATE jobs SET webhook_next_at = ? WHERE id = ?", (now + hold_s, row["id"])
+                )
+            return [self._job(row, now) for row in rows]
+
+    def finish_webhook(self, job_id: str, delivered: bool, error: str | None, retry_at: float | None) -> None:
+        if delivered:
+            status, next_at = WebhookStatus.DELIVERED.value, None
+        elif retry_at is not None:
+            status, next_at = WebhookStatus.PENDING.value, retry_at
+        else:
+            status, next_at = WebhookStatus.FAILED.value, None
+        with self._write() as connection:
+            connection.execute(
+                "UPDATE jobs SET webhook_status = ?, webhook_next_at = ?, webhook_error = ?, "
+                "webhook_attempts = webhook_attempts + 1 WHERE id = ? AND webhook_status = 'pending'",
+                (status, next_at, None if delivered else error, job_id),
+            )
 
     # --- housekeeping ---------------------------------------------------------------------------
 
