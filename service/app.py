@@ -9,8 +9,9 @@ What it assembles:
 * one router per resource (``service.routes``): plan, simulate, health (probes, metrics, info) and
   web (the browser page); handlers get the components through ``service.deps``;
 * the error handlers (``service.errors``: one JSON error format for every path), the body-size limit,
-  the optional API keys (``service.auth``; every route but the probes and the page's files) and the
-  request IDs (outermost, so every answer carries one);
+  the optional API keys and the tenants they name (``service.auth``, ``service.tenants``; every route
+  but the probes and the page's files), the per-tenant limits (``service.quotas``), the access log
+  (``service.access_log``) and the request IDs (outermost, so every answer carries one);
 * the OpenAPI document, with the request-body models that the routes parse themselves (they read the
   body only after admission control) and the bounds that depend on the settings.
 """
@@ -28,6 +29,7 @@ from pydantic import BaseModel
 from pydantic.json_schema import JsonSchemaMode, models_json_schema
 
 from model.worlddrive import WorldDrive
+from service.access_log import AccessLogMiddleware
 from service.auth import PUBLIC_PATHS, ApiKeyMiddleware
 from service.errors import MethodTable, install_error_handlers
 from service.lifecycle import Components
@@ -35,11 +37,13 @@ from service.limits import BodyLimitMiddleware
 from service.metrics import new_registry
 from service.plan.metrics import PlanMetrics
 from service.plan.service import PlanService
+from service.quotas import PLAN_RATE, SIMULATE_RATE, RateLimiter, TenantLimits
 from service.request_ids import add_request_ids
 from service.routes import health, plan, simulate, web
 from service.schemas.errors import DESCRIPTIONS
 from service.schemas.simulate import document_max_steps
 from service.simulate import SimulationJobs
+from service.tenants import DEFAULT_NAME_KEY, KeySource
 from worlddrive.settings import Settings
 
 API_TITLE = "WorldDrive"
@@ -51,8 +55,9 @@ def create_app(settings: Settings | None = None, *, model: WorldDrive | None = N
     """Build the app. ``model``: an already loaded ``WorldDrive`` to serve instead of loading one."""
     settings = settings or Settings()
     registry = new_registry()
+    keys = _key_source(settings)  # a bad key entry stops the start here, saying where
     plan_service = PlanService(settings, PlanMetrics(registry), model=model)
-    simulation = SimulationJobs(settings, registry, plan_service)
+    simulation = SimulationJobs(settings, registry, plan_service, tenant_names=keys.tenant_names)
     components = Components([plan_service, simulation])  # the plan component loads the model first
 
     @asynccontextmanager
@@ -78,22 +83,38 @@ def create_app(settings: Settings | None = None, *, model: WorldDrive | None = N
     app.state.metrics_registry = registry
     app.state.plan_service = plan_service
     app.state.simulation = simulation
+    app.state.keys = keys
+    app.state.tenant_limits = TenantLimits(
+        registry,
+        plan=RateLimiter(PLAN_RATE, settings.tenant_plan_rate, settings.tenant_plan_burst),
+        simulate=RateLimiter(SIMULATE_RATE, settings.tenant_simulate_rate, settings.tenant_simulate_burst),
+        max_queued_jobs=settings.tenant_max_queued_jobs,
+    )
     routers = (health.router, plan.router, simulate.router, web.router)
     for router in routers:
         app.include_router(router)
     install_error_handlers(app, MethodTable([*app.routes, *(r for router in routers for r in router.routes)]))
 
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    if settings.api_keys:  # unauthenticated requests are refused before anything else
-        app.add_middleware(
-            ApiKeyMiddleware, keys=settings.api_keys, public_paths=PUBLIC_PATHS | web.PUBLIC_PATHS
-        )
+    # Unauthenticated requests are refused before anything else; every other one gets its tenant.
+    app.add_middleware(ApiKeyMiddleware, keys=keys, public_paths=PUBLIC_PATHS | web.PUBLIC_PATHS)
+    app.add_middleware(AccessLogMiddleware, registry=registry, log_requests=settings.access_log)
     add_request_ids(app)  # outermost of all: every answer, 401 and 413 included, has an X-Request-ID
-    app.openapi = lambda: _openapi(app, settings)  # type: ignore[method-assign]
+    app.openapi = lambda: _openapi(app, settings, keys.enabled)  # type: ignore[method-assign]
     return app
 
 
-def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
+def _key_source(settings: Settings) -> KeySource:
+    """The API keys of the settings (``service.tenants``)."""
+    name_key = settings.tenant_name_key
+    return KeySource(
+        (key.get_secret_value() for key in settings.api_keys),
+        settings.api_keys_file,
+        name_key.get_secret_value().encode() if name_key is not None else DEFAULT_NAME_KEY,
+    )
+
+
+def _openapi(app: FastAPI, settings: Settings, api_keys: bool) -> dict[str, Any]:
     """The generated schema, plus the request-body models the routes reference (they parse their
     bodies themselves) and the bounds that are settings."""
     if app.openapi_schema is not None:
@@ -107,7 +128,7 @@ def _openapi(app: FastAPI, settings: Settings) -> dict[str, Any]:
     components.update(definitions.get("$defs", {}))
     document_max_steps(schema, settings.simulation_max_steps)
     _document_validation_errors(schema)
-    if settings.api_keys:
+    if api_keys:
         _document_api_keys(schema)
     app.openapi_schema = schema
     return schema

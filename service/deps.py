@@ -11,9 +11,12 @@ from typing import Annotated
 from fastapi import Depends, Request
 from prometheus_client import CollectorRegistry
 
+from service.auth import scope_tenant
 from service.lifecycle import Components
 from service.plan.service import PlanService
+from service.quotas import TenantLimits
 from service.simulate.component import SimulationJobs
+from service.tenants import ANONYMOUS_TENANT, Tenant
 from worlddrive.settings import Settings
 
 
@@ -37,8 +40,31 @@ def get_metrics_registry(request: Request) -> CollectorRegistry:
     return request.app.state.metrics_registry
 
 
+def get_tenant(request: Request) -> Tenant:
+    """The request's tenant (``service.auth``); ``anonymous`` when no key was checked."""
+    return scope_tenant(request.scope) or ANONYMOUS_TENANT
+
+
+def get_tenant_limits(request: Request) -> TenantLimits:
+    return request.app.state.tenant_limits
+
+
+def limit_plan_rate(request: Request) -> None:
+    """Route dependency of ``/plan``: a token of the tenant's bucket, or 429 (before the body is read)."""
+    limits = get_tenant_limits(request)
+    limits.check_rate(limits.plan, get_tenant(request).name, "/plan requests")
+
+
+def limit_simulate_rate(request: Request) -> None:
+    """Route dependency of ``POST /simulate``: as :func:`limit_plan_rate`, with its own bucket."""
+    limits = get_tenant_limits(request)
+    limits.check_rate(limits.simulate, get_tenant(request).name, "simulation requests")
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 PlanServiceDep = Annotated[PlanService, Depends(get_plan_service)]
 SimulationJobsDep = Annotated[SimulationJobs, Depends(get_simulation_jobs)]
 ComponentsDep = Annotated[Components, Depends(get_components)]
 MetricsRegistryDep = Annotated[CollectorRegistry, Depends(get_metrics_registry)]
+TenantDep = Annotated[Tenant, Depends(get_tenant)]
+TenantLimitsDep = Annotated[TenantLimits, Depends(get_tenant_limits)]

@@ -125,9 +125,53 @@ class Settings(BaseSettings):
     # --- security and shutdown ---
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
         default=(),
-        description="comma-separated keys; when set every route but /healthz and /readyz needs one",
+        description="comma-separated API keys, each `name:key` (the key of tenant `name`; several per name "
+        "for rotation), `name:sha256:<hex>` (the key's SHA-256) or a bare key (its tenant named "
+        "`key-<12 hex>`, a keyed hash); when keys are set every route but /healthz, /readyz and the page "
+        "needs one, and each tenant sees only its own jobs",
+    )
+    api_keys_file: Path | None = Field(
+        default=None,
+        description="a file of more API keys, one entry per line in the same formats (`#` comments); "
+        "re-read when it changes, so keys are added and revoked without a restart",
+    )
+    tenant_name_key: SecretStr | None = Field(
+        default=None,
+        description="key of the HMAC that names bare keys' tenants; unset: a fixed key, so a name can be "
+        "checked against a guessed key. Set it once, the same on every replica: changing it renames "
+        "bare keys' tenants (and orphans their jobs); named keys do not depend on it",
+    )
+    access_log: bool = Field(
+        default=True,
+        description="log one line per request (method, path, status, time, tenant; never the key)",
     )
     drain_timeout_s: float = Field(default=10.0, ge=0, description="how long shutdown waits for queued work")
+
+    # --- per-tenant limits (service/quotas.py) ---
+    tenant_plan_rate: float | None = Field(
+        default=None,
+        gt=0,
+        description="/plan requests per second each tenant may make on this replica (token bucket); "
+        "beyond it 429 with Retry-After; unset: no limit",
+    )
+    tenant_plan_burst: int = Field(
+        default=10, ge=1, description="/plan requests a tenant may make at once above its rate (bucket size)"
+    )
+    tenant_simulate_rate: float | None = Field(
+        default=None,
+        gt=0,
+        description="POST /simulate requests per second each tenant may make on this replica; "
+        "unset: no limit",
+    )
+    tenant_simulate_burst: int = Field(
+        default=5, ge=1, description="POST /simulate requests a tenant may make at once above its rate"
+    )
+    tenant_max_queued_jobs: int | None = Field(
+        default=None,
+        ge=1,
+        description="queued simulation jobs one tenant may have; beyond it POST /simulate answers 429, so "
+        "one tenant cannot fill the queue for everyone; unset: only simulation_max_queued applies",
+    )
 
     # --- /simulate jobs (service/simulate, worker/) ---
     queue_url: str | None = Field(
@@ -137,7 +181,10 @@ class Settings(BaseSettings):
     )
     data_dir: Path = Field(default=Path("data"), description="SQLite job database and videos")
     queue_key_prefix: str = Field(
-        default="worlddrive:sim:", min_length=1, description="Redis key prefix of the job queue"
+        default="{worlddrive:sim}:",
+        min_length=1,
+        description="Redis key prefix of the job queue; a hash tag `{...}` puts every key of the queue in "
+        "one Redis Cluster slot (a queue found under the same prefix without the braces is moved here)",
     )
     simulation_worker: Literal["process", "off"] = Field(
         default="process",
@@ -161,7 +208,25 @@ class Settings(BaseSettings):
         default=1000, ge=1, description="queued simulation jobs beyond which POST /simulate answers 503"
     )
 
-    @field_validator("api_keys", mode="before")
+    # --- completion webhooks (service/simulate/webhooks.py) ---
+    webhook_hosts: Annotated[tuple[str, ...], NoDecode] = Field(
+        default=(),
+        description="comma-separated hosts (`host` or `host:port`) a POST /simulate `webhook` URL may name; "
+        "none: webhooks are off (a request with one is a 422)",
+    )
+    webhook_secret: SecretStr | None = Field(
+        default=None,
+        description="secret each tenant's webhook signing key is derived from (GET /webhooks/secret); "
+        "required with webhook_hosts, at least 16 characters, the same on every replica",
+    )
+    webhook_max_attempts: int = Field(
+        default=8, ge=1, le=20, description="deliveries tried per webhook, 1 s apart then doubling"
+    )
+    webhook_timeout_s: float = Field(
+        default=10.0, gt=0, le=60, description="how long one delivery waits for the receiver's answer"
+    )
+
+    @field_validator("api_keys", "webhook_hosts", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):
@@ -174,6 +239,12 @@ class Settings(BaseSettings):
             raise ValueError(f"WORLDDRIVE_CHECKPOINT={self.checkpoint} is not a directory")
         if any(len(key.get_secret_value()) < 8 for key in self.api_keys):
             raise ValueError("WORLDDRIVE_API_KEYS: every key needs at least 8 characters")
+        if self.webhook_hosts and (
+            self.webhook_secret is None or len(self.webhook_secret.get_secret_value()) < 16
+        ):
+            raise ValueError(
+                "WORLDDRIVE_WEBHOOK_HOSTS needs WORLDDRIVE_WEBHOOK_SECRET (16 characters or more)"
+            )
         if self.response_margin_ms >= self.latency_budget_ms:
             raise ValueError("response_margin_ms must be smaller than latency_budget_ms")
         return self
@@ -186,6 +257,7 @@ class Settings(BaseSettings):
 
     def public_view(self) -> dict[str, object]:
         """Non-secret effective settings (for /info and logs)."""
-        view = self.model_dump(mode="json", exclude={"api_keys"})
-        view["api_keys_enabled"] = bool(self.api_keys)
+        secrets = {"api_keys", "api_keys_file", "tenant_name_key", "webhook_secret"}
+        view = self.model_dump(mode="json", exclude=secrets)
+        view["api_keys_enabled"] = bool(self.api_keys) or self.api_keys_file is not None
         return view

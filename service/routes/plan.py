@@ -13,12 +13,12 @@ import time
 from collections.abc import Awaitable
 from typing import Annotated, Literal, TypeVar
 
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
 from pydantic import Field
 from pydantic.json_schema import SkipJsonSchema
 
-from service.deps import PlanServiceDep
+from service.deps import PlanServiceDep, limit_plan_rate
 from service.errors import ApiError, client_closed
 from service.plan.api import PlanUpload
 from service.plan.batcher import Rejected
@@ -80,13 +80,15 @@ async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
         "with base64 frames. Frames of any size are resized to the model's resolution. Poses are "
         "[x, y, heading] in metres/radians, ego frame, at 0.5 s steps. `?render=png` returns the current "
         "frame with the candidates drawn instead of JSON. The request's deadline is the service's latency "
-        f"budget; a `{DEADLINE_HEADER}` header may only shorten it. Overload answers 503 with Retry-After."
+        f"budget; a `{DEADLINE_HEADER}` header may only shorten it. Overload answers 503 with Retry-After; "
+        "a caller over its per-tenant rate, 429 with Retry-After."
     ),
     response_model=PlanResponse,
     responses={
         200: {"content": {"image/png": {}}, "description": "the plan (JSON, or PNG with ?render=png)"},
-        **error_responses(400, 401, 413, 415, 422, 499, 503),
+        **error_responses(400, 401, 413, 415, 422, 429, 499, 503),
     },
+    dependencies=[Depends(limit_plan_rate)],  # a tenant over its rate: 429 before admission
     openapi_extra=_OPENAPI_BODY,
 )
 async def plan(

@@ -30,6 +30,7 @@ DESCRIPTIONS = {
     415: "unsupported content type",
     416: "the Range header is outside the file",
     422: "invalid input; `field` names it",
+    429: "over a per-tenant limit (request rate or queued jobs); see Retry-After",
     499: "the client disconnected before its request was served",
     503: "overloaded, a deadline that cannot be met, draining or not ready; see Retry-After",
 }

@@ -25,12 +25,13 @@ from model.types import (
 )
 from service.schemas.frames import Base64Frames
 from service.schemas.types import INTEGRAL
-from worker.jobs import Job, JobStatus
+from worker.jobs import Job, JobStatus, WebhookStatus
 
 MAX_SEED = 2**31 - 1
 MAX_FPS = 30.0
 DEFAULT_FPS = 2.0  # the future frames are 0.5 s apart: real time
 MAX_IDEMPOTENCY_KEY = 255
+MAX_WEBHOOK_URL = 2048
 
 _COORDINATE = {"type": "number", "minimum": -MAX_POSE_DISTANCE_M, "maximum": MAX_POSE_DISTANCE_M}
 _HEADING = {"type": "number", "minimum": -4 * math.pi, "maximum": 4 * math.pi}
@@ -68,6 +69,14 @@ class SimulateFields(BaseModel):
     )
     fps: Annotated[float, Field(gt=0, le=MAX_FPS)] | None = Field(
         default=None, description=f"frame rate of the video; absent or null: {DEFAULT_FPS:g} (real time)"
+    )
+    webhook: (
+        Annotated[str, Field(min_length=1, max_length=MAX_WEBHOOK_URL, json_schema_extra={"format": "uri"})]
+        | None
+    ) = Field(
+        default=None,
+        description="an http(s) URL to POST the job to, signed, once it is succeeded, failed or canceled; "
+        "its host must be one of the service's WORLDDRIVE_WEBHOOK_HOSTS (webhooks are off without them)",
     )
 
     @field_validator("trajectory", mode="before")
@@ -141,10 +150,18 @@ class VideoPublic(BaseModel):
     duration_s: float
 
 
+class WebhookPublic(BaseModel):
+    url: str
+    status: WebhookStatus = Field(description="pending (until delivered or given up), delivered, failed")
+    attempts: int = Field(description="deliveries tried so far")
+    error: str | None = Field(description="why the last try failed")
+
+
 class JobUrls(BaseModel):
     self: str
     video: str
     cancel: str
+    events: str
 
 
 class SimulationJobPublic(BaseModel):
@@ -166,6 +183,7 @@ class SimulationJobPublic(BaseModel):
     input: SimulationInputPublic
     request_id: str | None = Field(description="the X-Request-ID of the POST /simulate that created the job")
     video: VideoPublic | None = Field(description="set once succeeded, until expired")
+    webhook: WebhookPublic | None = Field(default=None, description="the completion webhook, if asked for")
     urls: JobUrls
 
 
@@ -205,5 +223,13 @@ def job_public(job: Job) -> SimulationJobPublic:
         input=SimulationInputPublic(**spec.__dict__),
         request_id=job.request_id,
         video=video,
-        urls=JobUrls(self=base, video=f"{base}/video", cancel=f"{base}/cancel"),
+        webhook=None
+        if job.webhook_url is None or job.webhook_status is None
+        else WebhookPublic(
+            url=job.webhook_url,
+            status=job.webhook_status,
+            attempts=job.webhook_attempts,
+            error=job.webhook_error,
+        ),
+        urls=JobUrls(self=base, video=f"{base}/video", cancel=f"{base}/cancel", events=f"{base}/events"),
     )

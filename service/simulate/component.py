@@ -6,6 +6,13 @@ starts as soon as the queue holds a job (checked every second, so jobs left from
 are picked up too; a deployment that never simulates never loads a second model), is restarted with
 backoff if it dies, and is stopped with SIGTERM (it finishes or releases its batch) on shutdown.
 
+Routes reach the queue only through :meth:`SimulationJobs.for_tenant`, a view that passes the
+caller's tenant as the owner to every call, so no route can read, list, cancel or replay another
+tenant's job by forgetting to. The component also refreshes ``sim_tenant_queued_jobs{tenant}`` (for
+the configured tenants only), removes stopped Redis workers (``JobQueue.prune_workers``) with the
+retention purge, and runs the webhook dispatcher (:mod:`service.simulate.webhooks`) when webhooks
+are on.
+
 Why a child process rather than a thread: TA-DiT denoising is long, Python-heavy work. In the
 service's process it would hold the GIL between ops and share torch's one intra-op thread pool with
 ``/plan``'s inference thread, so planning latency would swing with every simulation step. A child
@@ -25,11 +32,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Sequence
 
 from prometheus_client import CollectorRegistry, Counter, Gauge
 
 from model.presets import get_config
 from service.plan.service import PlanService
+from service.simulate.webhooks import WebhookDispatcher, WebhookMetrics, WebhookPolicy
+from worker.jobs import ANONYMOUS, Job, JobSpec, SimulationInput
 from worker.queue import JobQueue, QueueStats, QueueUnavailableError, open_queue_from_settings
 from worlddrive.settings import Settings
 
@@ -60,6 +70,56 @@ class SimulationMetrics:
         self.worker_up = Gauge(
             "sim_embedded_worker_up", "1 while the embedded worker runs", registry=registry
         )
+        self.tenant_queued = Gauge(
+            "sim_tenant_queued_jobs", "queued jobs per configured tenant", ["tenant"], registry=registry
+        )
+        self.workers_pruned = Counter(
+            "sim_workers_pruned", "stopped workers removed from the Redis consumer groups", registry=registry
+        )
+
+
+class TenantJobs:
+    """The job queue as one tenant sees it: every call passes the tenant as the owner, so a job of
+    another tenant is, to every route, a job that does not exist (404), and an Idempotency-Key is
+    the tenant's own."""
+
+    def __init__(self, queue: JobQueue, owner: str, max_queued: int | None) -> None:
+        self.queue = queue
+        self.owner = owner
+        self.max_queued = max_queued
+
+    def submit(
+        self,
+        spec: JobSpec,
+        payload: SimulationInput,
+        idempotency_key: str | None,
+        fingerprint: str,
+        request_id: str | None,
+        webhook_url: str | None,
+    ) -> tuple[Job, bool]:
+        """Raises OwnerQueueFullError at the tenant's cap (``tenant_max_queued_jobs``)."""
+        return self.queue.submit(
+            spec,
+            payload,
+            idempotency_key,
+            fingerprint,
+            request_id,
+            owner=self.owner,
+            webhook_url=webhook_url,
+            max_owner_queued=self.max_queued,
+        )
+
+    def get(self, job_id: str) -> Job | None:
+        return self.queue.get(job_id, owner=self.owner)
+
+    def list_jobs(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
+        return self.queue.list_jobs(limit, cursor, owner=self.owner)
+
+    def cancel(self, job_id: str) -> Job | None:
+        return self.queue.cancel(job_id, owner=self.owner)
+
+    def read_video(self, job_id: str) -> bytes | None:
+        return self.queue.read_video(job_id, owner=self.owner)
 
 
 class SimulationJobs:
@@ -68,10 +128,18 @@ class SimulationJobs:
     name = "simulation"
 
     def __init__(
-        self, settings: Settings, registry: CollectorRegistry, plan_service: PlanService | None = None
+        self,
+        settings: Settings,
+        registry: CollectorRegistry,
+        plan_service: PlanService | None = None,
+        tenant_names: Callable[[], Sequence[str]] = lambda: (ANONYMOUS,),
     ) -> None:
         self.settings = settings
         self.metrics = SimulationMetrics(registry)
+        self.tenant_names = tenant_names  # the configured tenants, for the per-tenant gauge
+        self.webhooks = WebhookPolicy(settings)
+        self.dispatcher = WebhookDispatcher(self.job_queue, self.webhooks, settings, WebhookMetrics(registry))
+        self._gauged_tenants: set[str] = set()
         self.plan_service = plan_service  # its loaded model tells the jobs' shape
         self.queue: JobQueue | None = None
         self._queue_ok = False
@@ -97,6 +165,10 @@ class SimulationJobs:
             raise QueueUnavailableError("the job queue is not open yet")
         return self.queue
 
+    def for_tenant(self, tenant: str) -> TenantJobs:
+        """The queue as ``tenant`` sees it (the only view routes use)."""
+        return TenantJobs(self.job_queue(), tenant, self.settings.tenant_max_queued_jobs)
+
     def queue_full(self) -> bool:
         """Whether the queue held ``simulation_max_queued`` jobs at the last check (at most 1 s ago)."""
         stats = self.last_stats
@@ -108,6 +180,8 @@ class SimulationJobs:
         self.queue = await asyncio.to_thread(open_queue_from_settings, self.settings)
         await self._check_queue()
         self._tasks.append(asyncio.create_task(self._monitor(), name="simulation-queue-monitor"))
+        if self.webhooks.enabled:
+            self._tasks.append(asyncio.create_task(self.dispatcher.run(), name="simulation-webhooks"))
 
     async def stop(self) -> None:
         self._stopping = True
@@ -142,17 +216,35 @@ class SimulationJobs:
         self.metrics.queue_depth.labels("queued").set(stats.queued)
         self.metrics.queue_depth.labels("running").set(stats.running)
         self.metrics.oldest_queued.set(stats.oldest_queued_age_s or 0.0)
+        await self._gauge_tenants()
         return stats
 
+    async def _gauge_tenants(self) -> None:
+        """``sim_tenant_queued_jobs`` for the tenants configured now; a removed tenant's series goes."""
+        assert self.queue is not None
+        names = list(self.tenant_names())
+        try:
+            counts = await asyncio.to_thread(self.queue.queued_by_owner, names)
+        except QueueUnavailableError:
+            return
+        for name, count in counts.items():
+            self.metrics.tenant_queued.labels(name).set(count)
+        for gone in self._gauged_tenants - set(names):
+            self.metrics.tenant_queued.remove(gone)
+        self._gauged_tenants = set(names)
+
     async def _purge(self) -> None:
-        """Delete videos past retention, also when no worker runs here (workers purge too)."""
+        """Delete videos past retention and forget stopped Redis workers, also when no worker runs here
+        (workers do both too)."""
         assert self.queue is not None
         try:
             purged = await asyncio.to_thread(self.queue.purge_expired)
+            pruned = await asyncio.to_thread(self.queue.prune_workers)
         except QueueUnavailableError:
             return
         if purged:
             log.info("expired %d simulation videos past retention", purged)
+        self.metrics.workers_pruned.inc(pruned)
 
     async def _monitor(self) -> None:
         restarts = 0

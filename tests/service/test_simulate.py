@@ -83,7 +83,9 @@ def test_create_answers_202_with_location_and_the_job(client: TestClient) -> Non
         "self": f"/simulate/{job['id']}",
         "video": f"/simulate/{job['id']}/video",
         "cancel": f"/simulate/{job['id']}/cancel",
+        "events": f"/simulate/{job['id']}/events",
     }
+    assert job["webhook"] is None
     assert client.get(job["urls"]["self"]).json() == job
     stored = client.app.state.simulation.queue.load_input(
         client.app.state.simulation.queue.claim("w", "cpu", 1)[0]
