@@ -326,6 +326,29 @@ async def cancel_simulation(jobs: SimulationJobsDep, tenant: TenantDep, job_id: 
     return _job_response(job, 202)
 
 
+# One event of the stream (OpenAPI 3.1 documents an event stream by the schema of one event): its
+# data is the job object, or for `gone` the job's id, or for `error` the service's error body.
+EVENT_SCHEMA = {
+    "type": "object",
+    "required": ["event", "data"],
+    "properties": {
+        "event": {"type": "string", "enum": ["status", "progress", "gone", "error"]},
+        "id": {"type": "string", "pattern": "^[0-9]+$"},
+        "data": {
+            "type": "string",
+            "contentMediaType": "application/json",
+            "contentSchema": {
+                "anyOf": [
+                    {"$ref": "#/components/schemas/SimulationJobPublic"},
+                    {"type": "object", "required": ["id"], "properties": {"id": {"type": "string"}}},
+                    {"$ref": "#/components/schemas/ErrorResponse"},
+                ]
+            },
+        },
+    },
+}
+
+
 def _event(sequence: int, kind: str, data: str) -> str:
     return f"id: {sequence}\nevent: {kind}\ndata: {data}\n\n"
 
@@ -362,7 +385,8 @@ async def job_events(view: TenantJobs, first: Job) -> AsyncIterator[str]:
             job = await run_in_threadpool(view.get, first.id)
         except QueueUnavailableError as error:
             sequence += 1
-            body = {"error": {"code": "queue_unavailable", "reason": str(error)}}
+            detail = {"code": "queue_unavailable", "field": None, "reason": str(error)}
+            body = {"error": {**detail, "request_id": current_request_id()}}
             yield _event(sequence, "error", json.dumps(body))
             return
 
@@ -378,9 +402,9 @@ async def job_events(view: TenantJobs, first: Job) -> AsyncIterator[str]:
     ),
     response_class=StreamingResponse,
     responses={
-        200: {"content": {"text/event-stream": {"schema": {"type": "string"}}}, "description": "the events"},
+        200: {"content": {"text/event-stream": {"schema": EVENT_SCHEMA}}, "description": "the events"},
         **error_responses(401, 404, 503),
-    },
+    },  # fmt: skip
 )
 async def simulation_events(jobs: SimulationJobsDep, tenant: TenantDep, job_id: str) -> StreamingResponse:
     view = _view(jobs, tenant)

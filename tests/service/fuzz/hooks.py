@@ -30,6 +30,7 @@ RULES_A_SCHEMA_CANNOT_STATE: dict[tuple[str, str], dict[str, str]] = {
     ("POST", "/simulate"): {
         "trajectory": "m from the ego",  # a pose's distance: two numbers together
         "Idempotency-Key": "was already used",  # the key names an earlier job with another body
+        "webhook": "webhooks are off",  # a setting: no host is allowed (WORLDDRIVE_WEBHOOK_HOSTS)
     },
     ("POST", "/web/render/camera.png"): {
         "rewards": "rewards for",  # one reward per candidate
