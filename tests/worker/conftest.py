@@ -13,11 +13,11 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 import redis
 
-from tests.live_server import free_port
 from tools.testkit import delete_prefix, redis_test_url, unique_prefix
 from worker.queue import JobQueue, QueueConfig
 from worker.queue.redis import RedisJobQueue
@@ -25,6 +25,24 @@ from worker.queue.sqlite import SQLiteJobQueue
 
 QueueFactory = Callable[..., JobQueue]
 REDIS_BACKENDS = ("redis", "redis-hash-tag", "redis-cluster")
+
+
+def cluster_ports() -> int:
+    """A free port whose cluster bus port (+10000) is free too (and below 65536)."""
+    import random
+    import socket
+
+    for _ in range(200):
+        port = random.randint(20000, 50000)
+        with contextlib.ExitStack() as probes:
+            try:
+                for candidate in (port, port + 10000):
+                    probe = probes.enter_context(socket.socket())
+                    probe.bind(("127.0.0.1", candidate))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free pair of ports for the Redis Cluster node")
 
 
 @contextlib.contextmanager
@@ -37,13 +55,13 @@ def one_node_cluster() -> Iterator[str]:
         if os.environ.get("WORLDDRIVE_REQUIRE_REDIS") == "1":
             pytest.fail(reason + " [WORLDDRIVE_REQUIRE_REDIS=1]")
         pytest.skip(reason)
-    port = free_port()
+    port = cluster_ports()
     with tempfile.TemporaryDirectory(prefix="worlddrive-cluster-") as directory:
         server = subprocess.Popen(
             [
                 binary, "--port", str(port), "--bind", "127.0.0.1", "--cluster-enabled", "yes",
                 "--cluster-config-file", f"{directory}/nodes.conf", "--dir", directory,
-                "--save", "", "--appendonly", "no",
+                "--save", "", "--appendonly", "no", "--logfile", f"{directory}/redis.log",
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -55,9 +73,11 @@ def one_node_cluster() -> Iterator[str]:
                 try:
                     node.ping()
                     break
-                except redis.exceptions.ConnectionError:
-                    if time.monotonic() > deadline:
-                        raise
+                except redis.exceptions.ConnectionError as error:
+                    if time.monotonic() > deadline or server.poll() is not None:
+                        log = Path(directory, "redis.log")
+                        reason = log.read_text()[-2000:] if log.exists() else "no log"
+                        raise RuntimeError(f"the Redis Cluster node did not start: {reason}") from error
                     time.sleep(0.05)
             node.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
             while b"cluster_state:ok" not in node.execute_command("CLUSTER", "INFO"):
