@@ -642,20 +642,29 @@ def test_canceled_and_failed_jobs_call_their_webhooks_until_the_last_try(make_qu
 # --- Redis only -----------------------------------------------------------------------------------
 
 
-def redis_queue(backend: str, queue: JobQueue) -> RedisJobQueue:
-    if backend == "sqlite":
-        pytest.skip("a Redis backend test")
+def redis_queue(queue: JobQueue) -> RedisJobQueue:
     assert isinstance(queue, RedisJobQueue)
     return queue
 
 
+def test_a_prefix_has_a_hash_tag_or_says_it_is_not_cluster_safe() -> None:
+    from worker.queue.redis_keys import DEFAULT_PREFIX, RedisKeys, hash_tag, untagged
+
+    assert RedisKeys(DEFAULT_PREFIX).cluster_safe and hash_tag(DEFAULT_PREFIX) == "worlddrive:sim"
+    assert untagged(DEFAULT_PREFIX) == "worlddrive:sim:"  # the old default, moved on first use
+    assert not RedisKeys("worlddrive:sim:").cluster_safe and untagged("worlddrive:sim:") is None
+    for broken in ("a{b:", "a{}b:", ""):  # a brace without a tag (an empty one is none) is a mistake
+        with pytest.raises(ValueError):
+            RedisKeys(broken)
+    with pytest.raises(ValueError, match="hash tag"):
+        RedisJobQueue("redis+cluster://127.0.0.1:1", prefix="worlddrive:sim:")
+
+
+@pytest.mark.parametrize("backend", ["redis-hash-tag", "redis-cluster"])
 def test_every_key_of_a_hash_tagged_queue_is_in_one_slot(backend: str, make_queue) -> None:
     from redis.crc import key_slot
 
-    queue = redis_queue(backend, make_queue(lease_s=0.2, retention_s=0.3))
-    if backend == "redis":
-        assert not queue.keys.cluster_safe
-        pytest.skip("this prefix has no hash tag")
+    queue = redis_queue(make_queue(lease_s=0.2, retention_s=0.3))
     assert queue.keys.cluster_safe
     for seed in range(3):
         queue.submit(
@@ -674,8 +683,9 @@ def test_every_key_of_a_hash_tagged_queue_is_in_one_slot(backend: str, make_queu
     assert len({key_slot(name.encode()) for name in names}) == 1, names
 
 
+@pytest.mark.parametrize("backend", REDIS_BACKENDS)
 def test_a_job_hash_without_an_owner_reads_as_anonymous(backend: str, queue: JobQueue) -> None:
-    queue = redis_queue(backend, queue)
+    queue = redis_queue(queue)
     job_id = submit(queue)
     queue.redis.hdel(queue.keys.job(job_id), "owner")  # as the first layout wrote it
     job = queue.get(job_id, owner=ANONYMOUS)
@@ -685,8 +695,9 @@ def test_a_job_hash_without_an_owner_reads_as_anonymous(backend: str, queue: Job
     assert queue.cancel(job_id, owner=ANONYMOUS).status is JobStatus.CANCELED
 
 
+@pytest.mark.parametrize("backend", REDIS_BACKENDS)
 def test_stopped_workers_are_removed_from_the_consumer_group(backend: str, make_queue) -> None:
-    queue = redis_queue(backend, make_queue(lease_s=0.3))
+    queue = redis_queue(make_queue(lease_s=0.3))
     first, second = queue.keys.stream(SPEC), queue.keys.stream(spec(steps=8))
     submit(queue)
     submit(queue, steps=8)
