@@ -426,8 +426,10 @@ def choose_runtime(
 ) -> RuntimeChoice:
     """Build, check and time ``candidates`` (see the module docstring); the fastest that passes serves.
 
-    ``torch`` is always a candidate (the reference, and the fallback when every other one fails). A
-    single candidate is built and checked, not timed. With ``allow_mix``, when the stages' fastest
+    ``torch`` is always built (the reference, and the fallback when every candidate fails), but it is
+    timed against the others only when it is one of ``candidates`` (``auto``): a runtime asked for by
+    name serves whenever it passes, faster than torch or not. A single candidate is built and checked,
+    not timed. With ``allow_mix``, when the stages' fastest
     runtimes differ and together beat the fastest single runtime by MIX_GAIN, that per-stage mix is
     checked for parity, timed against it and serves if it is faster (``mixed``).
     """
@@ -471,7 +473,8 @@ def choose_runtime(
         else:
             reports[name] = CandidateReport(name, "ok", info=runtime.describe())
         built[name] = runtime
-    passing = list(built)
+    # The candidates that passed; torch, added only as the fallback, competes only when asked for.
+    passing = [name for name in built if name in candidates]
     if len(passing) > 1:
         batch = min(batch_sizes)
         timing_frames = frames[:1].expand(batch, -1, -1, -1, -1).contiguous()
@@ -508,7 +511,9 @@ def choose_runtime(
         if best not in built:  # unreachable in practice: eager PyTorch always builds
             built[best] = PlanRuntime(model)
             reports[best] = CandidateReport(best, "ok")
-        reports[best].reason = "the only candidate that passed"
+        reports[best].reason = (
+            "the only candidate that passed" if passing else "the fallback: no candidate passed"
+        )
     reports[best].status = "chosen"
     choice = RuntimeChoice(built[best], [reports[n] for n in names])
     (log_fn or log.info)(choice.summary())

@@ -212,3 +212,11 @@ def test_a_mix_is_proposed_only_when_its_stages_save_enough(shipped):
     )
     close = {**fast_encoder, "encoders": 9.8, "total": 27.8}  # saves 0.2 of 20 ms: below MIX_GAIN
     assert runtimes._mix(shipped, built, {"a": close, "b": fast_rest}, best="b") is None
+
+
+def test_a_runtime_named_alone_serves_when_it_passes_and_torch_is_only_the_fallback(shipped):
+    choice = runtimes.choose_runtime(shipped, ["torchscript"], parity_scenes=1, rounds=1)
+    by_name = {c.name: c for c in choice.candidates}
+    assert choice.name == "torchscript" and by_name["torchscript"].status == "chosen", choice.summary()
+    assert by_name["torch"].status == "ok" and by_name["torch"].median_ms is None  # built, never timed
+    assert by_name["torchscript"].reason == "the only candidate that passed"
