@@ -9,11 +9,13 @@ and the warning says that its plans and videos are meaningless.
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import torch
 
 from model.worlddrive import WorldDrive
+from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -36,3 +38,20 @@ def load_model(
         seed,
     )
     return WorldDrive.from_preset(preset, seed=seed, device=device)
+
+
+def resolve_export_root(settings: Settings, model: WorldDrive, checkpoint: str | Path | None) -> Path:
+    """Where the exported graphs of ``model`` live (the plan runtimes' and the worker's VAE decode):
+    ``WORLDDRIVE_EXPORT_DIR`` when set, else ``<checkpoint>/export`` when the checkpoint directory is
+    writable, else ``<data_dir>/export/<preset>-<weights digest>``. Each export there is checked
+    against its manifest before it is used, and rebuilt when stale or corrupt."""
+    if settings.export_dir is not None:
+        return Path(settings.export_dir)
+    from model.export import manifest
+
+    # manifest.default_export_root's rule, checked here first: beside a writable checkpoint the
+    # weights digest (seconds for a large model) is not needed.
+    if checkpoint is not None and Path(checkpoint).is_dir() and os.access(checkpoint, os.W_OK):
+        return Path(checkpoint) / "export"
+    weights = manifest.weights_digest(model)
+    return manifest.default_export_root(model, None, weights, cache_root=Path(settings.data_dir) / "export")

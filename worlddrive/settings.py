@@ -49,9 +49,22 @@ class Settings(BaseSettings):
     )
     plan_torchscript: bool = Field(
         default=True,
-        description="on CPU, run the encoders and planner as TorchScript graphs traced at start-up (one per "
-        "batch size, same values as eager): they run without holding the GIL, so the /plan workers and "
-        "the event loop stop queueing for it",
+        description="on CPU, TorchScript graphs traced at start-up (one per batch size, same values as "
+        "eager, run without holding the GIL) are one of the candidates of plan_runtime=auto; false takes "
+        "them out (plan_runtime=torchscript with false is an error)",
+    )
+    plan_runtime: Literal["auto", "torch", "torchscript", "onnxruntime", "openvino"] = Field(
+        default="auto",
+        description="what runs /plan's encoders, planner and rewarder: auto (at start-up every installed "
+        "runtime is built, checked against eager PyTorch and timed; the fastest that passes serves), or "
+        "one of them; a runtime that is missing, fails to load or fails the check falls back to torch "
+        "(logged, and shown in /info)",
+    )
+    export_dir: Path | None = Field(
+        default=None,
+        description="export cache of the ONNX Runtime / OpenVINO graphs (/plan and the worker's VAE "
+        "decode), rebuilt when stale; unset: `<checkpoint>/export` if the checkpoint directory is "
+        "writable, else `<data_dir>/export/<preset>-<weights digest>`",
     )
     plan_worker_nice: int = Field(
         default=0,
@@ -146,6 +159,12 @@ class Settings(BaseSettings):
     )
     simulation_worker_threads: int = Field(default=1, ge=1, description="torch threads of that worker")
     simulation_max_batch: int = Field(default=4, ge=1, le=64, description="jobs denoised as one batch")
+    simulation_decode_runtime: Literal["auto", "torch", "onnxruntime", "openvino"] = Field(
+        default="auto",
+        description="what runs the worker's VAE decode: auto (exported decoders checked against PyTorch "
+        "and timed at start-up; PyTorch unless one is faster), or one of them (used if it passes the "
+        "check, else PyTorch)",
+    )
     simulation_max_steps: int = Field(default=200, ge=1, description="largest `steps` a job may ask for")
     simulation_lease_s: float = Field(
         default=30.0, gt=0, description="a worker that misses heartbeats this long loses its jobs"
@@ -176,6 +195,10 @@ class Settings(BaseSettings):
             raise ValueError("WORLDDRIVE_API_KEYS: every key needs at least 8 characters")
         if self.response_margin_ms >= self.latency_budget_ms:
             raise ValueError("response_margin_ms must be smaller than latency_budget_ms")
+        if self.plan_runtime == "torchscript" and not self.plan_torchscript:
+            raise ValueError(
+                "WORLDDRIVE_PLAN_RUNTIME=torchscript contradicts WORLDDRIVE_PLAN_TORCHSCRIPT=false"
+            )
         return self
 
     def resolved_checkpoint(self) -> Path | None:

@@ -1,5 +1,6 @@
-"""The ``/plan`` lifespan component: loads the model, warms every batch size up, runs the micro-batcher,
-admits or sheds requests, and drains on shutdown.
+"""The ``/plan`` lifespan component: loads the model, chooses what runs its networks
+(``WORLDDRIVE_PLAN_RUNTIME``, :mod:`model.export.runtimes`), warms every batch size up, runs the
+micro-batcher, admits or sheds requests, and drains on shutdown.
 
 :class:`PlanService` is what the route holds (``service.deps.PlanServiceDep``). Its request steps, in
 the route's order: :meth:`admit` (before the body is read: 503 at once when the request could not be
@@ -15,10 +16,13 @@ import contextlib
 import logging
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import torch
 from starlette.concurrency import run_in_threadpool
 
+from model.export import runtimes
+from model.export.runtimes import RuntimeChoice
 from model.worlddrive import WorldDrive, fast_bf16
 from service.loop_lag import LoopLagMonitor
 from service.plan.api import PlanAPI, PlanInput, PlanResult, PlanUpload
@@ -27,7 +31,7 @@ from service.plan.cost import BatchCostModel, RecentTimes
 from service.plan.metrics import PlanMetrics
 from service.request_ids import current_request_id
 from service.schemas.plan import MAX_K, PlanResponse
-from worlddrive.loading import load_model
+from worlddrive.loading import load_model, resolve_export_root
 from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -47,6 +51,8 @@ class PlanService:
         self.api: PlanAPI | None = None
         self.batcher: MicroBatcher[PlanInput, PlanResult] | None = None
         self.warmed_up = False
+        self.runtime_choice: RuntimeChoice | None = None  # what runs the networks (choose_runtime)
+        self.export_root: Path | None = None
         self.load_seconds: float | None = None
         # Handler entry to submit (body, parsing, decoding): the entry check's finish prediction
         # starts that much later, so a request that submit would refuse is refused before its body
@@ -66,8 +72,9 @@ class PlanService:
         self.load_seconds = time.perf_counter() - began
         self.metrics.model_ready.set(1)
         log.info(
-            "plan ready in %.1f s: %d worker(s), batch <= %d, cost model (ms) %s",
+            "plan ready in %.1f s on %s: %d worker(s), batch <= %d, cost model (ms) %s",
             self.load_seconds,
+            self.runtime_choice.name if self.runtime_choice is not None else "?",
             self.batcher.workers,
             self.batcher.max_batch_size,
             {n: round(1000 * s, 2) for n, s in self.batcher.cost.snapshot().items()},
@@ -85,9 +92,9 @@ class PlanService:
         model.set_autocast(fast_bf16(model.device) if bf16 == "auto" else bf16)
         api = PlanAPI(model, checkpoint, settings.max_image_pixels, settings.parallel_decode)
         max_batch = settings.max_batch_size or api.max_batch_size
-        if settings.plan_torchscript and model.device.type == "cpu":
-            model.trace_plan(range(1, max_batch + 1))
         self.api = api
+        # Before the calibration: the learnt batch times are the chosen runtime's.
+        self.runtime_choice = self._choose_runtime(model, checkpoint, max_batch)
         self.batcher = MicroBatcher(
             api.run_batch,
             max_batch_size=max_batch,
@@ -104,6 +111,50 @@ class PlanService:
             self.batcher.calibrate(lambda i: examples[i], repeats=3)
         self.warmed_up = True
 
+    def _choose_runtime(self, model: WorldDrive, checkpoint: Path | None, max_batch: int) -> RuntimeChoice:
+        """Build, check and time the candidates of ``WORLDDRIVE_PLAN_RUNTIME`` on this machine and attach
+        the choice (:func:`model.export.runtimes.choose_runtime`; torch when every candidate fails)."""
+        settings = self.settings
+        torchscript = settings.plan_torchscript and model.device.type == "cpu"
+        candidates = runtimes.candidates_for(settings.plan_runtime, torchscript=torchscript)
+        if any(name in runtimes.EXPORTED for name in candidates):
+            self.export_root = resolve_export_root(settings, model, checkpoint)
+        log.info(
+            "choosing the plan runtime (WORLDDRIVE_PLAN_RUNTIME=%s): candidates %s, exports in %s",
+            settings.plan_runtime,
+            ", ".join(candidates),
+            self.export_root,
+        )
+        choice = runtimes.choose_runtime(
+            model,
+            candidates,
+            batch_sizes=range(1, max_batch + 1),
+            threads=settings.torch_threads,
+            export_root=self.export_root,
+            log_fn=log.info,
+        )
+        if settings.plan_runtime != "auto" and choice.name != settings.plan_runtime:
+            report = next(c for c in choice.candidates if c.name == settings.plan_runtime)
+            log.warning(
+                "WORLDDRIVE_PLAN_RUNTIME=%s is not serving (%s: %s); /plan runs on %s",
+                settings.plan_runtime,
+                report.status,
+                report.reason,
+                choice.name,
+            )
+        runtimes.attach(model, choice.runtime)
+        return choice
+
+    def runtime_info(self) -> dict[str, object] | None:
+        """The plan runtime's choice for ``/info``: the setting, the export root, ``choice.to_dict()``."""
+        if self.runtime_choice is None:
+            return None
+        return {
+            "setting": self.settings.plan_runtime,
+            "export_root": str(self.export_root) if self.export_root is not None else None,
+            **self.runtime_choice.to_dict(),
+        }
+
     async def stop(self) -> None:
         self.metrics.model_ready.set(0)
         await self.loop_lag.stop()
@@ -111,10 +162,14 @@ class PlanService:
             await asyncio.to_thread(self.batcher.stop, self.settings.drain_timeout_s)
         if self.api is not None:
             self.api.close()
+            if self.runtime_choice is not None and self.api.model.plan_runtime is self.runtime_choice.runtime:
+                runtimes.attach(self.api.model, None)  # a caller's model goes back as it came
 
     def readiness(self) -> tuple[bool, str]:
         if self.api is None:
             return False, "model not loaded"
+        if self.runtime_choice is None:
+            return False, "choosing the plan runtime"
         if not self.warmed_up:
             return False, "warming up"
         if self.batcher is None or not self.batcher.alive:

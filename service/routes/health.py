@@ -5,6 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 
+from model.plan_graphs import PlanGraphs
+from model.worlddrive import WorldDrive
 from service.deps import ComponentsDep, MetricsRegistryDep, PlanServiceDep, SettingsDep
 from service.metrics import export
 from service.schemas.health import ReadinessResponse
@@ -45,13 +47,14 @@ async def info(plans: PlanServiceDep, settings: SettingsDep) -> dict[str, object
     api, batcher = plans.api, plans.batcher
     model = None
     if api is not None:
-        graphs = api.model.plan_graphs
         model = {
             "preset": api.preset,
             "checkpoint": str(api.checkpoint) if api.checkpoint is not None else None,
             "image_size": list(api.image_size),
             "bf16": {"vae": api.model.vae_bf16, "networks": api.model.network_bf16},
-            "torchscript_batch_sizes": [] if graphs is None else graphs.batch_sizes,
+            "torchscript_batch_sizes": _torchscript_batch_sizes(api.model),
+            # The choice of WORLDDRIVE_PLAN_RUNTIME: what serves, why, every candidate's outcome.
+            "plan_runtime": plans.runtime_info(),
         }
     batching = None
     if batcher is not None:
@@ -63,3 +66,15 @@ async def info(plans: PlanServiceDep, settings: SettingsDep) -> dict[str, object
             "batch_exec_ms": {str(n): round(1000 * s, 3) for n, s in batcher.cost.snapshot().items()},
         }
     return {"model": model, "batching": batching, "settings": settings.public_view()}
+
+
+def _torchscript_batch_sizes(model: WorldDrive) -> list[int]:
+    """The batch sizes that run as TorchScript graphs: the attached runtime's (``torchscript``, or a
+    per-stage mix with a TorchScript part), else the model's own traced graphs."""
+    runtime = model.plan_runtime
+    parts = list(getattr(runtime, "parts", {}).values()) or [runtime]
+    for part in parts:
+        graphs = getattr(part, "graphs", None)
+        if isinstance(graphs, PlanGraphs):
+            return list(graphs.batch_sizes)
+    return [] if model.plan_graphs is None else list(model.plan_graphs.batch_sizes)

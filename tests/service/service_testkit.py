@@ -49,9 +49,11 @@ def settings_for_tests(**overrides: object) -> Settings:
         "max_body_bytes": 2 * 1024 * 1024,
         "max_image_pixels": 1000 * 1000,
         "warmup": True,
-        # fp32 eager: exact comparisons hold on every CPU (test_operations covers bf16 and TorchScript).
+        # fp32 eager: exact comparisons hold on every CPU (test_operations covers bf16 and TorchScript,
+        # test_plan_runtime the other runtimes and auto, the default, whose choice takes seconds).
         "autocast_bf16": False,
-        "plan_torchscript": False,
+        "plan_runtime": "torch",
+        "simulation_decode_runtime": "torch",
         "drain_timeout_s": 5.0,
         # The /simulate component: a throwaway SQLite queue, no worker process.
         "data_dir": tempfile.mkdtemp(prefix="worlddrive-service-test-"),

@@ -84,9 +84,10 @@ def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
 
     from model.worlddrive import fast_bf16
 
-    with make_client(model, autocast_bf16="auto", plan_torchscript=True) as served:
+    with make_client(model, autocast_bf16="auto", plan_runtime="torchscript") as served:
         info = served.get("/info").json()["model"]
         assert info["torchscript_batch_sizes"] == [1, 2]  # every batch size the batcher runs
+        assert info["plan_runtime"]["runtime"] == "torchscript"
         bf16 = fast_bf16(torch.device("cpu"))
         assert info["bf16"] == {"vae": bf16, "networks": bf16}
         response = served.post("/plan", files=frame_files(), data=form(k=3))
@@ -95,9 +96,9 @@ def test_default_precision_and_torchscript_graphs_serve_the_eager_values(model):
         api = served.app.state.plan_service.api
         batch = [api.example_input(seed, k=4) for seed in (7, 8)]
         traced = api.run_batch(batch)
-        graphs, model.plan_graphs = model.plan_graphs, None
+        runtime, model.plan_runtime = model.plan_runtime, None
         eager = api.run_batch(batch)
-        model.plan_graphs = graphs
+        model.plan_runtime = runtime
         for a, b in zip(traced, eager, strict=True):
             assert (a.rewards == b.rewards).all() and (a.trajectories == b.trajectories).all()
         assert gc.get_freeze_count() > 0  # start-up objects are out of the collector's way

@@ -28,6 +28,9 @@ def base_url(tmp_path_factory):
         data_dir=tmp_path_factory.mktemp("web-data"),
         simulation_worker="process",
         simulation_max_steps=20,
+        # The runtime choices (auto, the default) take seconds; test_plan_runtime.py covers them.
+        plan_runtime="torch",
+        simulation_decode_runtime="torch",
     )
     with live_server(create_app(settings)) as base:
         yield base

@@ -22,6 +22,7 @@ REWARDS = [0.2, 0.9, 0.5]
 
 def settings(tmp_path, **overrides) -> Settings:
     values = dict(checkpoint=None, warmup=False, data_dir=tmp_path, simulation_worker="off", max_batch_size=2)
+    values["plan_runtime"] = "torch"  # auto's choice takes seconds (tests/service/test_plan_runtime.py)
     return Settings(_env_file=None, **(values | overrides))
 
 

@@ -149,6 +149,9 @@ def test_loadtest_command_against_the_real_service(tmp_path) -> None:
         data_dir=tmp_path / "data",
         simulation_worker="process",
         simulation_max_steps=4,
+        # The runtime choices (auto, the default) take seconds; test_plan_runtime.py covers them.
+        plan_runtime="torch",
+        simulation_decode_runtime="torch",
     )
     out = tmp_path / "report"
     with live_server(create_app(settings)) as base:
