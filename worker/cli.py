@@ -62,6 +62,12 @@ def _model_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, help="seed of that random-init model (WORLDDRIVE_SEED)")
     parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument(
+        "--decode-runtime",
+        choices=("auto", "torch", "onnxruntime", "openvino"),
+        help="what runs the VAE decode (WORLDDRIVE_SIMULATION_DECODE_RUNTIME)",
+    )
+    parser.add_argument("--export-dir", help="export cache of the exported decoders (WORLDDRIVE_EXPORT_DIR)")
 
 
 def _settings_with(args: argparse.Namespace) -> Settings:
@@ -81,6 +87,8 @@ def _settings_with(args: argparse.Namespace) -> Settings:
         "simulation_max_batch": args.max_batch,
         "simulation_worker_threads": args.threads,
         "simulation_drain_timeout_s": args.drain_timeout_s,
+        "simulation_decode_runtime": args.decode_runtime,
+        "export_dir": args.export_dir,
     }
     return Settings(**{name: value for name, value in overrides.items() if value is not None})
 
@@ -91,12 +99,17 @@ def _worker(args: argparse.Namespace) -> int:
     from worker.loop import SimulationWorker, WorkerOptions
     from worker.queue import open_queue_from_settings
     from worker.runner import ModelRunner
+    from worlddrive.loading import resolve_export_root
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = _settings_with(args)
     torch.set_num_threads(settings.simulation_worker_threads)
     queue = open_queue_from_settings(settings)
-    runner = ModelRunner.load(settings.resolved_checkpoint(), settings.preset, settings.seed, args.device)
+    checkpoint = settings.resolved_checkpoint()
+    runner = ModelRunner.load(checkpoint, settings.preset, settings.seed, args.device)
+    decode_runtime = settings.simulation_decode_runtime
+    root = None if decode_runtime == "torch" else resolve_export_root(settings, runner.model, checkpoint)
+    runner.choose_decode_runtime(decode_runtime, root)
     worker = SimulationWorker(
         queue,
         runner,

@@ -195,8 +195,11 @@ class SimulationJobs:
             "--drain-timeout-s", str(settings.simulation_drain_timeout_s),
             "--preset", settings.preset,
             "--seed", str(settings.seed),
+            "--decode-runtime", settings.simulation_decode_runtime,
             "--exit-with-parent",
         ]  # fmt: skip
+        if settings.export_dir is not None:
+            command += ["--export-dir", str(settings.export_dir)]
         if settings.queue_url:
             command += ["--queue-url", settings.queue_url]
         checkpoint = settings.resolved_checkpoint()

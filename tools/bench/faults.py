@@ -51,12 +51,14 @@ class WorkerPool:
         self.started += 1
         name = f"fault-w{self.started}"
         log_path = self.log_dir / f"{name}.log"
+        # The VAE decode stays on torch: the trials test the queue, and choosing a decode runtime
+        # (export, check, timing) would lengthen every replacement worker's start.
         command = [
             sys.executable, "-m", "worlddrive.cli", "worker",
             "--queue-url", self.queue_url, "--data-dir", str(self.data_dir),
             "--queue-key-prefix", self.prefix, "--lease-s", str(self.lease_s), "--max-batch", "2",
             "--threads", "1", "--worker-id", name, "--preset", "cpu", "--seed", "0",
-            "--poll-interval-s", "0.05", *extra_args,
+            "--poll-interval-s", "0.05", "--decode-runtime", "torch", *extra_args,
         ]  # fmt: skip
         with log_path.open("wb") as log:
             self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
