@@ -15,6 +15,7 @@ from tools.bench.plan import (
     bench_targets,
     bucket_fractions,
     make_target,
+    parse_variant,
     server_rejections,
 )
 from tools.loadtest.arrivals import arrival_count
@@ -102,3 +103,14 @@ def test_a_level_sized_for_n_requests_sends_n_even_when_the_product_rounds_below
     assert arrival_count(rate, 10 / rate) == 10
     assert arrival_count(10.0, 0.95) == 9 and arrival_count(10.0, 1.0) == 10  # still rounded down
     assert arrival_count(0.1, 1.0) == 1  # at least one request
+
+
+def test_a_variant_is_a_label_and_an_environment():
+    assert parse_variant("auto:") == ("auto", {})
+    assert parse_variant("ts:WORLDDRIVE_PLAN_RUNTIME=torchscript, WORLDDRIVE_TORCH_THREADS=1") == (
+        "ts",
+        {"WORLDDRIVE_PLAN_RUNTIME": "torchscript", "WORLDDRIVE_TORCH_THREADS": "1"},
+    )
+    for bad in ("no-colon", ":A=1", "x:A"):
+        with pytest.raises(ValueError, match="--variant"):
+            parse_variant(bad)

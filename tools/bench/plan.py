@@ -1,8 +1,9 @@
 """``worlddrive bench plan``: capacity and latency of ``POST /plan`` over HTTP, batching on vs off.
 
 By default it starts two servers on 127.0.0.1, batching on and ``WORLDDRIVE_MAX_BATCH_SIZE=1``
-(or benches ``--url``). Only one server is loaded at a time, and the two servers' levels alternate,
-so on a shared CPU whose load drifts both see the same conditions. For each server:
+(or benches ``--url``); with ``--variant``, one server per mode and variant (e.g. two plan
+runtimes). Only one server is loaded at a time, and the servers' levels alternate, so on a shared
+CPU whose load drifts all see the same conditions. For each server:
 
 1. overhead: sequential requests (batch 1): client-side latency vs the server's model time;
 2. capacity: the highest Poisson rate whose p99 stays within the budget, every non-200 answer
@@ -264,6 +265,17 @@ def bench_targets(targets: list[Target], options: BenchOptions) -> list[dict[str
             "batching": target.info["batching"],
             "overhead_batch1": overhead,
         }
+        plan_runtime = (target.info.get("model") or {}).get("plan_runtime")
+        if plan_runtime:  # the runtime the server chose, and each candidate's outcome and median
+            results[target.label]["plan_runtime"] = {
+                "runtime": plan_runtime["runtime"],
+                "setting": plan_runtime.get("setting"),
+                "candidates": {
+                    c["name"]: {"status": c["status"], "median_ms": c["median_ms"]}
+                    for c in plan_runtime["candidates"]
+                },
+            }
+            print(f"  plan runtime: {results[target.label]['plan_runtime']}", flush=True)
     print("\n== capacity search (levels alternate between the servers)", flush=True)
     step = 0
     while any(t.search is not None and t.search.rate is not None for t in targets):
@@ -326,10 +338,30 @@ def _auth_header() -> str:
     return f"Bearer {first}" if first else "Bearer none"
 
 
+def parse_variant(text: str) -> tuple[str, dict[str, str]]:
+    """``LABEL:NAME=VALUE[,NAME=VALUE...]`` (``--variant``) -> (label, environment)."""
+    label, sep, assignments = text.partition(":")
+    if not sep or not label.strip():
+        raise ValueError(f"--variant {text!r}: expected LABEL:NAME=VALUE[,NAME=VALUE...]")
+    env = {}
+    for item in filter(None, (part.strip() for part in assignments.split(","))):
+        name, eq, value = item.partition("=")
+        if not eq or not name:
+            raise ValueError(f"--variant {text!r}: {item!r} is not NAME=VALUE")
+        env[name] = value
+    return label.strip(), env
+
+
 def run(
-    url: str | None, modes: list[str], options: BenchOptions, server_env: dict[str, str]
+    url: str | None,
+    modes: list[str],
+    options: BenchOptions,
+    server_env: dict[str, str],
+    variants: dict[str, dict[str, str]] | None = None,
 ) -> dict[str, Any]:
-    """Bench ``url``, or spawn a server per mode ('on': the model's max batch, 'off': batch 1)."""
+    """Bench ``url``, or spawn a server per mode ('on': the model's max batch, 'off': batch 1), and per
+    variant (its environment on top of ``server_env``) when ``variants`` are given: every server's
+    levels alternate, so the variants are compared on the same (shared) machine."""
     report: dict[str, Any] = {"options": options.__dict__, "machine": _machine(), "runs": []}
     if url is not None:
         report["runs"] = bench_targets([make_target(url.rstrip("/"), "given server", options)], options)
@@ -337,24 +369,39 @@ def run(
     with contextlib.ExitStack() as servers:
         targets = []
         for mode in modes:  # started one after the other: each warms up on a quiet(er) machine
-            env = {
-                "WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms),
-                # /plan alone: no simulation worker process, a throwaway job queue (--server-env overrides).
-                "WORLDDRIVE_SIMULATION_WORKER": "off",
-                "WORLDDRIVE_DATA_DIR": tempfile.mkdtemp(prefix="worlddrive-bench-"),
-                **server_env,
-            }
-            if mode == "off":
-                env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
-            log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{mode}.log")
-            base = servers.enter_context(spawned_server(env, log_path))
-            targets.append(make_target(base, f"batching {mode}", options))
+            for variant, variant_env in (variants or {"": {}}).items():
+                env = {
+                    "WORLDDRIVE_LATENCY_BUDGET_MS": str(options.budget_ms),
+                    # /plan alone: no simulation worker process, a throwaway job queue (--server-env
+                    # overrides).
+                    "WORLDDRIVE_SIMULATION_WORKER": "off",
+                    "WORLDDRIVE_DATA_DIR": tempfile.mkdtemp(prefix="worlddrive-bench-"),
+                    **server_env,
+                    **variant_env,
+                }
+                if mode == "off":
+                    env["WORLDDRIVE_MAX_BATCH_SIZE"] = "1"
+                label = f"batching {mode}" + (f" {variant}" if variant else "")
+                name = label.replace(" ", "-")
+                log_path = os.path.join(tempfile.gettempdir(), f"worlddrive-bench-server-{name}.log")
+                base = servers.enter_context(spawned_server(env, log_path))
+                targets.append(make_target(base, label, options))
         report["runs"] = bench_targets(targets, options)
     runs = {r["label"]: r for r in report["runs"]}
     if "batching on" in runs and "batching off" in runs and runs["batching off"]["capacity_rps"]:
         report["capacity_ratio_on_vs_off"] = round(
             runs["batching on"]["capacity_rps"] / runs["batching off"]["capacity_rps"], 2
         )
+    if variants and len(variants) > 1:
+        first = next(iter(variants))
+        report["capacity_ratio_vs_first_variant"] = {
+            mode: {
+                variant: round(runs[f"batching {mode} {variant}"]["capacity_rps"] / reference, 2)
+                for variant in variants
+            }
+            for mode in modes
+            if (reference := runs[f"batching {mode} {first}"]["capacity_rps"])
+        }
     _print_summary(report)
     return report
 
@@ -370,7 +417,8 @@ def _machine() -> dict[str, Any]:
 
 def _print_summary(report: dict[str, Any]) -> None:
     print("\n== summary", flush=True)
-    header = f"{'config':<14}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
+    width = max([14, *(len(run_["label"]) + 2 for run_ in report["runs"])])
+    header = f"{'config':<{width}}{'capacity/s':>11}{'half: p50':>11}{'p90':>8}{'p99':>8}{'max':>8}{'ok%':>8}"
     header += f"{'2x: 503 p99*':>13}{'srv<=1ms**':>11}{'adm. p99':>10}{'srv<=slo***':>12}{'ok%':>8}"
     header += f"{'batch1 overhead':>17}"
     print(header)
@@ -385,7 +433,7 @@ def _print_summary(report: dict[str, Any]) -> None:
             return "-" if d in ({}, None) else str(d)
 
         print(
-            f"{run_['label']:<14}{run_['capacity_rps']:>11}{g(half, 'ok_ms', 'p50'):>11}"
+            f"{run_['label']:<{width}}{run_['capacity_rps']:>11}{g(half, 'ok_ms', 'p50'):>11}"
             f"{g(half, 'ok_ms', 'p90'):>8}{g(half, 'ok_ms', 'p99'):>8}{g(half, 'ok_ms', 'max'):>8}"
             f"{g(half, 'ok_fraction'):>8}{g(double, 'rejected_at_admission_ms', 'p99'):>13}"
             f"{g(double, 'server_503', 'within_1ms'):>11}{g(double, 'ok_ms', 'p99'):>10}"
@@ -401,6 +449,8 @@ def _print_summary(report: dict[str, Any]) -> None:
     print("*** fraction of the level's 200s the server answered within the budget (handler entry to answer)")
     if "capacity_ratio_on_vs_off" in report:
         print(f"capacity ratio, batching on / off: {report['capacity_ratio_on_vs_off']}")
+    if "capacity_ratio_vs_first_variant" in report:
+        print(f"capacity ratio against the first variant: {report['capacity_ratio_vs_first_variant']}")
 
 
 def register(cli: Any) -> None:
@@ -439,6 +489,15 @@ def register(cli: Any) -> None:
         metavar="NAME=VALUE",
         help="environment of the started servers (repeatable), e.g. WORLDDRIVE_TORCH_THREADS=1",
     )
+    bench.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="LABEL:NAME=VALUE[,...]",
+        help="with no --url: start one server per variant and mode, with this environment on top of "
+        "--server-env, and alternate their levels (repeatable), e.g. --variant auto: "
+        "--variant torchscript:WORLDDRIVE_PLAN_RUNTIME=torchscript",
+    )
 
 
 def _bench_plan(args: argparse.Namespace) -> int:
@@ -456,7 +515,15 @@ def _bench_plan(args: argparse.Namespace) -> int:
     )
     modes = [mode.strip() for mode in args.modes.split(",") if mode.strip()]
     server_env = dict(item.split("=", 1) for item in args.server_env)
-    report = run(args.url, modes, options, server_env=server_env)
+    try:
+        variants = dict(parse_variant(text) for text in args.variant)
+    except ValueError as error:
+        print(f"bench plan: {error}", file=sys.stderr)
+        return 2
+    if len(variants) != len(args.variant):
+        print("bench plan: two --variant options have the same label", file=sys.stderr)
+        return 2
+    report = run(args.url, modes, options, server_env=server_env, variants=variants or None)
     text = json.dumps(report, indent=1)
     print(text)
     if args.json:
