@@ -2,7 +2,9 @@
 
 The reference is ``WorldDrive.plan`` run eagerly (no TorchScript graphs, no runtime) at the
 precision the runtime runs at: fp32 for the exported graphs, the model's own precision for
-``torch`` / ``torchscript``. Per scene, a runtime agrees when
+``torch`` / ``torchscript``, and at the same batch size (under bf16 eager itself differs between
+batch sizes by more than the tolerances: 4e-3 m and 2e-2 in reward between batch 1 and 4 on the
+shipped checkpoint). Per scene, a runtime agrees when
 
 - every candidate trajectory is within ``TRAJECTORY_TOLERANCE_M`` (1e-3 m) of the reference's, pose
   by pose (a different top-k anchor or order is a difference of metres, so this also says "the
@@ -138,24 +140,25 @@ def check_parity(
     sizes = sorted(set(batch_sizes or (1, count)))
     precision = str(getattr(runtime, "precision", "fp32"))
     ids = list(scene_ids) if scene_ids is not None else list(range(count))
-    with _eager(model, precision):
-        reference = _cat(_plan_in_batches(model, frames, ego, k, max(sizes)))
+    with _eager(model, precision):  # one reference per batch size: the same batches as the runtime's
+        references = {size: _cat(_plan_in_batches(model, frames, ego, k, size)) for size in sizes}
+    reference = references[max(sizes)]
     previous = model.plan_runtime
     trajectory_diff = torch.zeros(count)
     reward_diff = torch.zeros(count)
     same_selected = torch.ones(count, dtype=torch.bool)
+    eager_selected = reference["selected"].clone()
     candidate_selected = reference["selected"].clone()
     try:
         model.plan_runtime = runtime
         for size in sizes:
-            out = _cat(_plan_in_batches(model, frames, ego, k, size))
-            diff = (out["trajectories"] - reference["trajectories"]).abs().flatten(1).amax(dim=1)
+            out, expected = _cat(_plan_in_batches(model, frames, ego, k, size)), references[size]
+            diff = (out["trajectories"] - expected["trajectories"]).abs().flatten(1).amax(dim=1)
             trajectory_diff = torch.maximum(trajectory_diff, diff)
-            reward_diff = torch.maximum(
-                reward_diff, (out["rewards"] - reference["rewards"]).abs().amax(dim=1)
-            )
-            differs = out["selected"] != reference["selected"]
+            reward_diff = torch.maximum(reward_diff, (out["rewards"] - expected["rewards"]).abs().amax(dim=1))
+            differs = out["selected"] != expected["selected"]
             candidate_selected = torch.where(differs, out["selected"], candidate_selected)
+            eager_selected = torch.where(differs, expected["selected"], eager_selected)
             same_selected &= ~differs
     finally:
         model.plan_runtime = previous
@@ -169,7 +172,7 @@ def check_parity(
                 "scene": ids[row],
                 "trajectory_diff_m": float(trajectory_diff[row]),
                 "reward_diff": float(reward_diff[row]),
-                "selected_eager": int(reference["selected"][row]),
+                "selected_eager": int(eager_selected[row]),
                 "selected_runtime": int(candidate_selected[row]),
                 # How close the eager choice was: a near tie flips on rounding alone.
                 "eager_reward_gap": float(ranked[0] - ranked[1]) if len(ranked) > 1 else None,

@@ -220,3 +220,18 @@ def test_a_runtime_named_alone_serves_when_it_passes_and_torch_is_only_the_fallb
     assert choice.name == "torchscript" and by_name["torchscript"].status == "chosen", choice.summary()
     assert by_name["torch"].status == "ok" and by_name["torch"].median_ms is None  # built, never timed
     assert by_name["torchscript"].reason == "the only candidate that passed"
+
+
+def test_torchscript_under_bf16_passes_parity_against_eager_at_its_own_batch_sizes(shipped, scenes):
+    # Under bf16 eager itself differs between batch 1 and batch 3 by more than the tolerances; the
+    # graphs equal eager at each batch size, so the check compares batch with batch.
+    precision = (shipped.vae_bf16, shipped.network_bf16)
+    shipped.set_autocast(True)
+    try:
+        runtime = runtimes.TorchScriptRuntime(shipped, [1, 3])
+        frames, ego = scenes
+        report = parity.check_parity(shipped, runtime, frames, ego, k=5, batch_sizes=[1, 3])
+        assert report.precision == "bf16" and report.passed, report.summary()
+        assert report.agreement == 1.0 and not report.disagreements
+    finally:
+        shipped.set_autocast(*precision)
