@@ -105,6 +105,13 @@ class MapLane:
     def lane_id(self) -> str:
         return f"rbc{self.roadblock}_lc{self.fid}" if self.connector else f"rb{self.roadblock}_lane{self.fid}"
 
+    @property
+    def mean_width(self) -> float:
+        """The polygon's area over the baseline's length: the width of the scorer's corridors built
+        on this lane (the red-light connector area); its outline stays the map's own polygon."""
+        length = float(shapely.LineString(self.baseline).length) if len(self.baseline) > 1 else 0.0
+        return float(self.polygon.area) / length if length > 1e-6 else 0.0
+
 
 @dataclass(frozen=True)
 class NuPlanRoadMap(RoadMap):
@@ -422,7 +429,7 @@ class NuPlanMap:
                 Lane(
                     lane.lane_id,
                     to_local(lane.baseline, origin),
-                    0.0,
+                    lane.mean_width,
                     on_route=lane.roadblock in route_roadblocks,
                 )
             )
