@@ -110,8 +110,9 @@ def register(cli: CommandLine) -> None:
         _eval_world_model,
         group="eval",
     )
+    add_data_argument(world)
     world.add_argument("--samples", type=_positive, default=32, help="test samples (default 32)")
-    world.add_argument("--split", choices=("train", "val", "test"), default="test")
+    world.add_argument("--split", default=None, help="default: test, navtest (navsim), val (nuscenes)")
     world.add_argument("--steps", type=_positive, default=None, help="sampling steps (default: the preset's)")
     world.add_argument(
         "--trajectories", type=_positive, default=6, help="trajectories per sample for motion sensitivity"
@@ -543,21 +544,30 @@ def _ignore_samples(plan):
 def _eval_world_model(args: argparse.Namespace) -> int:
     import torch
 
+    from model.data.data_spec import DEFAULT_TEST_SPLIT
+    from model.data.openscene import DataLayoutError
     from model.evaluation.world_model import evaluate_world_model, format_report
     from model.worlddrive import WorldDrive
 
     torch.set_num_threads(args.threads)
-    model = WorldDrive.from_pretrained(args.checkpoint)
-    report = evaluate_world_model(
-        model,
-        args.split,
-        args.samples,
-        steps=args.steps,
-        trajectories=args.trajectories,
-        seed=args.seed,
-        plot_path=args.plot,
-        fid_fvd=args.fid_fvd,
-    )
+    args.split = args.split or DEFAULT_TEST_SPLIT[args.data.kind]
+    try:
+        args.data.check_split(args.split)
+        model = WorldDrive.from_pretrained(args.checkpoint)
+        report = evaluate_world_model(
+            model,
+            args.split,
+            args.samples,
+            steps=args.steps,
+            trajectories=args.trajectories,
+            seed=args.seed,
+            plot_path=args.plot,
+            fid_fvd=args.fid_fvd,
+            data=args.data,
+        )
+    except (ValueError, DataLayoutError) as error:
+        print(error, file=sys.stderr)
+        return 2
     _write_json(report, args.json_out)
     if args.json:
         json.dump(report, sys.stdout, indent=2)

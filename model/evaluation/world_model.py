@@ -26,6 +26,12 @@ diffusion steps with the same noise, the TA-DiT's x0 error (future frames) given
 counterfactual's own trajectory tokens vs the expert's. A model that ignores the trajectory has a
 ratio of 1; the latent MSE between the two true futures bounds how far apart they can be.
 
+Logged data (``--data navsim:ROOT`` or ``nuscenes:ROOT``): the only true future is the logged one, so
+the report compares the expert (logged) trajectory's generated future with the logged frames, the VAE
+round trip and FID / FVD of those, and keeps the motion-sensitivity analysis (it needs no truth). The
+counterfactual comparisons and the trajectory swap need the renderer's true view along a trajectory
+that was not driven: procedural data only (the report says so in their place).
+
 FID / FVD (``fid_fvd=True``, ``--no-fid-fvd`` skips them; ``model.evaluation.generative_metrics``):
 FID over all generated vs true future frames (samples x 9 of each), FVD over the 9-frame clips
 (samples of each), for the expert, the counterfactual (against its own true future) and the VAE
@@ -45,7 +51,9 @@ import cv2
 import numpy as np
 import torch
 
-from model.data.generate import iter_split, split_seed
+from model.data.data_spec import DataSpec, as_spec
+from model.data.generate import split_seed
+from model.data.sources import load_samples
 from model.evaluation import generative_metrics
 from model.evaluation.anchors import counterfactual_anchor
 from model.presets import HISTORY_LATENT_FRAMES
@@ -57,6 +65,7 @@ SSIM_C1 = (0.01 * 255) ** 2
 SSIM_C2 = (0.03 * 255) ** 2
 DISTANCE_BINS = (0.0, 2.0, 5.0, 10.0, 20.0, 40.0, 1e9)
 SWAP_TIMESTEPS = (999, 700, 500, 300, 100)
+PROCEDURAL_ONLY = "procedural data only: needs the renderer's true future along a trajectory not driven"
 
 
 def psnr(generated: np.ndarray, reference: np.ndarray) -> float:
@@ -140,13 +149,19 @@ def evaluate_world_model(
     plot_path: str | Path | None = None,
     batch_size: int = 8,
     fid_fvd: bool = True,
+    data: DataSpec | str | None = None,
 ) -> dict[str, Any]:
-    """The report described in the module docstring, as a JSON-ready dict."""
+    """The report described in the module docstring, as a JSON-ready dict (``count`` samples of
+    ``split`` of ``data``, the procedural benchmark by default)."""
     model.eval()
+    spec = as_spec(data)
+    rendered = spec.kind == "procedural"
     height, width = model.world_model_image_size
     anchors = model.vocabulary.anchors.astype(np.float64)
     steps = model.default_simulation_steps if steps is None else steps
-    samples = list(iter_split(split, count))
+    samples = load_samples(spec, split, count)
+    if not samples:
+        raise ValueError(f"{spec} {split}: no samples")
     rng = np.random.default_rng([seed, 11])
     generated: dict[str, list[np.ndarray]] = {"expert": [], "counterfactual": []}
     truth: dict[str, list[np.ndarray]] = {"expert": [], "counterfactual": []}
@@ -159,17 +174,26 @@ def evaluate_world_model(
             [model.prepare_frames(list(s.history_frames(height, width)), (height, width)) for s in chunk]
         )
         expert = np.stack([s.expert_trajectory for s in chunk])
-        cf = np.stack(
-            [
-                anchors[counterfactual_anchor(s.expert_trajectory, anchors, split_seed(split, s.index))]
-                for s in chunk
-            ]
+        cf = (
+            np.stack(
+                [
+                    anchors[counterfactual_anchor(s.expert_trajectory, anchors, split_seed(split, s.index))]
+                    for s in chunk
+                ]
+            )
+            if rendered
+            else expert
         )
         seeds = [seed * 1000 + start + i for i in range(len(chunk))]
-        for name, plans in (("expert", expert), ("counterfactual", cf)):
+        kinds = (("expert", expert), ("counterfactual", cf)) if rendered else (("expert", expert),)
+        for name, plans in kinds:
             video = model.simulate(frames, torch.from_numpy(plans).float(), steps=steps, seed=seeds)
             generated[name].append(video.numpy())
-            views = [s.future_frames(height, width, p) for s, p in zip(chunk, plans, strict=True)]
+            # procedural: the true view from each pose; logged: the log's own frames (the expert's)
+            views = [
+                s.future_frames(height, width, p if rendered else None)
+                for s, p in zip(chunk, plans, strict=True)
+            ]
             truth[name].append(np.stack(views))
         with torch.inference_mode():
             expert_latents = model.vae.encode_video(frames_to_tensor(truth["expert"][-1]).to(model.device))
@@ -177,11 +201,12 @@ def evaluate_world_model(
         reconstructed.append(
             ((decoded + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
         )
-        swap_errors.append(
-            trajectory_swap_errors(
-                model, frames, truth["counterfactual"][-1], expert_latents, cf, expert, seeds
+        if rendered:
+            swap_errors.append(
+                trajectory_swap_errors(
+                    model, frames, truth["counterfactual"][-1], expert_latents, cf, expert, seeds
+                )
             )
-        )
         # Motion sensitivity: the same noise, several trajectories per sample.
         for row, sample in enumerate(chunk):
             others = anchors[rng.choice(len(anchors), size=trajectories - 1, replace=False)]
@@ -199,32 +224,33 @@ def evaluate_world_model(
                 for j in range(i + 1, len(plans)):
                     pairs_cos.append(float(cosine[i, j]))
                     pairs_dist.append(trajectory_distance(plans[i], plans[j]))
-    gen = {name: np.concatenate(v) for name, v in generated.items()}
-    true = {name: np.concatenate(v) for name, v in truth.items()}
+    gen = {name: np.concatenate(v) for name, v in generated.items() if v}
+    true = {name: np.concatenate(v) for name, v in truth.items() if v}
     round_trip = np.concatenate(reconstructed)
+    comparisons = {"expert_vs_true_expert": (gen["expert"], true["expert"])}
+    if rendered:
+        comparisons["counterfactual_vs_true_counterfactual"] = (gen["counterfactual"], true["counterfactual"])
+    comparisons["vae_round_trip_expert"] = (round_trip, true["expert"])
     report: dict[str, Any] = {
+        "data": str(spec),
         "split": split,
         "samples": len(samples),
         "steps": steps,
         "frames_size": [height, width],
         "expert_vs_true_expert": _per_frame(gen["expert"], true["expert"]),
-        "counterfactual_vs_true_counterfactual": _per_frame(gen["counterfactual"], true["counterfactual"]),
-        "counterfactual_vs_true_expert": _per_frame(gen["counterfactual"], true["expert"]),
+        "counterfactual_vs_true_counterfactual": (
+            _per_frame(gen["counterfactual"], true["counterfactual"]) if rendered else PROCEDURAL_ONLY
+        ),
+        "counterfactual_vs_true_expert": (
+            _per_frame(gen["counterfactual"], true["expert"]) if rendered else PROCEDURAL_ONLY
+        ),
         "vae_round_trip_expert": _per_frame(round_trip, true["expert"]),
-        "counterfactual_own_vs_expert": own_vs_expert(
-            gen["counterfactual"], true["counterfactual"], true["expert"]
+        "counterfactual_own_vs_expert": (
+            own_vs_expert(gen["counterfactual"], true["counterfactual"], true["expert"])
+            if rendered
+            else PROCEDURAL_ONLY
         ),
-        "fid_fvd": (
-            fid_fvd_report(
-                {
-                    "expert_vs_true_expert": (gen["expert"], true["expert"]),
-                    "counterfactual_vs_true_counterfactual": (gen["counterfactual"], true["counterfactual"]),
-                    "vae_round_trip_expert": (round_trip, true["expert"]),
-                }
-            )
-            if fid_fvd
-            else "skipped (--no-fid-fvd)"
-        ),
+        "fid_fvd": fid_fvd_report(comparisons) if fid_fvd else "skipped (--no-fid-fvd)",
     }
     for key in list(report):
         if isinstance(report[key], dict) and "psnr" in report[key]:
@@ -243,7 +269,7 @@ def evaluate_world_model(
                     "mean_cosine": float(cos[mask].mean()),
                 }
             )
-    report["trajectory_swap"] = _swap_report(swap_errors)
+    report["trajectory_swap"] = _swap_report(swap_errors) if rendered else PROCEDURAL_ONLY
     report["motion_sensitivity"] = {
         "pairs": len(cos),
         "trajectories_per_sample": trajectories,
@@ -378,7 +404,8 @@ def _plot(distances: np.ndarray, cosines: np.ndarray, path: Path) -> Path:
 def format_report(report: dict[str, Any]) -> str:
     """A plain-text table of the report."""
     lines = [
-        f"World model on {report['samples']} {report['split']} samples, {report['steps']} sampling steps, "
+        f"World model on {report['samples']} {report.get('data', 'procedural')} {report['split']} samples, "
+        f"{report['steps']} sampling steps, "
         f"{report['frames_size'][0]}x{report['frames_size'][1]} frames",
         f"{'comparison':<40}{'PSNR dB':>9}{'SSIM':>7}   per frame PSNR (0.5 .. 4.5 s)",
     ]
@@ -389,31 +416,41 @@ def format_report(report: dict[str, Any]) -> str:
         "vae_round_trip_expert",
     ):
         row = report[key]
+        if isinstance(row, str):
+            lines.append(f"{key:<40}{row}")
+            continue
         frames = " ".join(f"{value:.1f}" for value in row["psnr"])
         lines.append(f"{key:<40}{row['mean_psnr']:>9.2f}{row['mean_ssim']:>7.3f}   {frames}")
     paired = report["counterfactual_own_vs_expert"]
-    lines.append(
-        f"counterfactual, own minus expert true future: {paired['mean_psnr_difference_db']:+.3f} dB "
-        f"(standard error {paired['stderr_db']:.3f}, own closer in {100 * paired['rows_own_better']:.0f}% "
-        f"of {paired['samples']} samples; the two true futures: {paired['true_futures_psnr_db']:.2f} dB)"
-    )
-    lines.append(
-        "  per frame (0.5 .. 4.5 s), dB +- standard error: "
-        + "  ".join(
-            f"{d:+.2f} +- {e:.2f}"
-            for d, e in zip(paired["per_frame_difference_db"], paired["per_frame_stderr_db"], strict=True)
-        )
-    )
-    swap = report["trajectory_swap"]
-    lines.append(
-        f"trajectory swap ({swap['samples']} counterfactual futures; latent MSE between the true "
-        f"counterfactual and expert futures {swap['true_futures_mse']:.4f}): x0 MSE own / expert tokens"
-    )
-    for row in swap["timesteps"]:
+    if isinstance(paired, str):
+        lines.append(f"counterfactual, own minus expert true future: {paired}")
+    else:
         lines.append(
-            f"  t = {row['timestep']:>3}: {row['own_mse']:.4f} / {row['swapped_mse']:.4f} "
-            f"(ratio {row['ratio']:.3f}, own better in {100 * row['rows_own_better']:.0f}% of rows)"
+            f"counterfactual, own minus expert true future: {paired['mean_psnr_difference_db']:+.3f} dB "
+            f"(standard error {paired['stderr_db']:.3f}, own closer in "
+            f"{100 * paired['rows_own_better']:.0f}% of {paired['samples']} samples; the two true "
+            f"futures: {paired['true_futures_psnr_db']:.2f} dB)"
         )
+        lines.append(
+            "  per frame (0.5 .. 4.5 s), dB +- standard error: "
+            + "  ".join(
+                f"{d:+.2f} +- {e:.2f}"
+                for d, e in zip(paired["per_frame_difference_db"], paired["per_frame_stderr_db"], strict=True)
+            )
+        )
+    swap = report["trajectory_swap"]
+    if isinstance(swap, str):
+        lines.append(f"trajectory swap: {swap}")
+    else:
+        lines.append(
+            f"trajectory swap ({swap['samples']} counterfactual futures; latent MSE between the true "
+            f"counterfactual and expert futures {swap['true_futures_mse']:.4f}): x0 MSE own / expert tokens"
+        )
+        for row in swap["timesteps"]:
+            lines.append(
+                f"  t = {row['timestep']:>3}: {row['own_mse']:.4f} / {row['swapped_mse']:.4f} "
+                f"(ratio {row['ratio']:.3f}, own better in {100 * row['rows_own_better']:.0f}% of rows)"
+            )
     motion = report["motion_sensitivity"]
     pearson, spearman = (
         "n/a" if motion[key] is None else f"{motion[key]:.3f}" for key in ("pearson", "spearman")

@@ -23,6 +23,13 @@ def test_eval_commands_parse_their_flags():
     assert (args.split, args.samples, args.threads) == ("val", 300, 2)
 
 
+def test_eval_world_model_names_a_split_the_data_does_not_have(capsys):
+    from worlddrive.cli import main
+
+    assert main(["eval", "world-model", "--split", "navtest", "--samples", "1"]) == 2
+    assert "--split 'navtest': the procedural benchmark has" in capsys.readouterr().err
+
+
 def test_building_the_command_line_imports_no_torch():
     _run(
         "import sys, worlddrive.cli; worlddrive.cli.build_cli(); "

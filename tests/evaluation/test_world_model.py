@@ -84,3 +84,31 @@ def test_trajectory_swap_ratio_is_one_when_the_dit_cannot_see_the_trajectory(shi
     report = evaluate_world_model(model, "test", 2, steps=1, trajectories=2, plot_path=None, fid_fvd=False)
     for row in report["trajectory_swap"]["timesteps"]:
         assert row["ratio"] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["navsim", "nuscenes"])
+def test_world_model_evaluation_on_logged_data(shipped, tmp_path, kind):
+    """``--data navsim|nuscenes``: the expert against its logged future, the VAE round trip and motion
+    sensitivity; the counterfactual parts say why they are procedural only."""
+    from model.data.export_formats import export_nuscenes, export_openscene
+    from model.data.generate import make_sample
+    from model.evaluation.world_model import PROCEDURAL_ONLY
+
+    samples = [make_sample("test", i) for i in range(2)]
+    if kind == "navsim":
+        export_openscene(samples, tmp_path, split="test", image_size=(72, 128))
+        data, split = f"navsim:{tmp_path}", "test"
+    else:
+        export_nuscenes(samples, tmp_path, image_size=(90, 160))
+        data, split = f"nuscenes:{tmp_path}", "all"
+    report = evaluate_world_model(shipped, split, 2, steps=1, trajectories=2, fid_fvd=False, data=data)
+    assert report["data"] == data and report["samples"] == 2
+    for key in ("expert_vs_true_expert", "vae_round_trip_expert"):
+        assert len(report[key]["psnr"]) == 9 and np.isfinite(report[key]["mean_psnr"])
+    # the logged future is the rendered expert future, re-encoded as JPEG: the round trip is close
+    assert report["vae_round_trip_expert"]["mean_psnr"] > 15
+    for key in ("counterfactual_vs_true_counterfactual", "counterfactual_own_vs_expert", "trajectory_swap"):
+        assert report[key] == PROCEDURAL_ONLY
+    assert report["motion_sensitivity"]["pairs"] == 2
+    text = format_report(report)
+    assert data in text and PROCEDURAL_ONLY in text
