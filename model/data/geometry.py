@@ -15,6 +15,12 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def quaternion_yaw(quaternion) -> float:
+    """Yaw of a (w, x, y, z) quaternion (nuPlan / OpenScene and nuScenes rotations)."""
+    w, x, y, z = (float(v) for v in quaternion)
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
 def rotation(heading: np.ndarray | float) -> np.ndarray:
     """(..., 2, 2) rotation matrices for ``heading``."""
     c, s = np.cos(heading), np.sin(heading)

@@ -37,13 +37,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from model.data.geometry import poses_to_local, rotation
-from model.data.navsim import quaternion_yaw
+from model.data.geometry import poses_to_local, quaternion_yaw, rotation
 from model.data.openscene import (
-    CorruptImageError,
     DataLayoutError,
     KeyframeBoxes,
     LoggedCamera,
@@ -83,23 +80,12 @@ def scene_splits() -> dict[str, list[str]]:
 class NuScenesCamera(LoggedCamera):
     """CAM_FRONT JPEGs: centre rows cropped to the asked aspect, bilinear resize, RGB."""
 
-    def frames(self, times_s, poses, height: int, width: int) -> np.ndarray:
-        if poses is not None:
-            raise ValueError("real camera frames exist only along the logged trajectory")
-        images = []
-        for t in times_s:
-            path = self.paths_by_time.get(round(float(t), 3))
-            if path is None:
-                raise ValueError(f"no logged front-camera frame at t = {t:+.1f} s")
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise CorruptImageError(f"cannot decode {path}")
-            rows = int(round(bgr.shape[1] * height / width))
-            if rows < bgr.shape[0]:
-                top = (bgr.shape[0] - rows) // 2
-                bgr = bgr[top : top + rows]
-            images.append(cv2.resize(bgr, (width, height), interpolation=cv2.INTER_LINEAR)[..., ::-1])
-        return np.stack(images)
+    def crop(self, bgr: np.ndarray, height: int, width: int) -> np.ndarray:
+        rows = int(round(bgr.shape[1] * height / width))
+        if rows < bgr.shape[0]:
+            top = (bgr.shape[0] - rows) // 2
+            bgr = bgr[top : top + rows]
+        return bgr
 
 
 def _version_dir(root: Path, split: str) -> Path:
@@ -116,10 +102,6 @@ def _version_dir(root: Path, split: str) -> Path:
         f"{root}: expected {root}/{preferred}/scene.json (and the other tables: {', '.join(TABLES)}) and "
         f"{root}/samples/CAM_FRONT/*.jpg; found versions {[p.name for p in versions] or 'none'}"
     )
-
-
-def _quaternion_yaw(rotation_wxyz) -> float:
-    return quaternion_yaw(rotation_wxyz)
 
 
 @dataclass
@@ -217,7 +199,7 @@ class NuScenesDataset:
         if row is None:
             raise ValueError(f"sample {sample['token']} has no LIDAR_TOP or CAM_FRONT key frame")
         pose = self.tables["ego_pose"][row["ego_pose_token"]]
-        return np.array([pose["translation"][0], pose["translation"][1], _quaternion_yaw(pose["rotation"])])
+        return np.array([pose["translation"][0], pose["translation"][1], quaternion_yaw(pose["rotation"])])
 
     def _velocity(self, annotation: dict) -> np.ndarray:
         """The devkit's ``box_velocity``: centre difference of the neighbouring annotations (m/s)."""
@@ -241,7 +223,7 @@ class NuScenesDataset:
             for r in self.annotations.get(sample["token"], [])
             if int(r.get("num_lidar_pts", 1)) + int(r.get("num_radar_pts", 0)) > 0
         ]
-        world = np.array([[*r["translation"][:2], _quaternion_yaw(r["rotation"])] for r in rows]).reshape(
+        world = np.array([[*r["translation"][:2], quaternion_yaw(r["rotation"])] for r in rows]).reshape(
             -1, 3
         )
         velocity = np.array([self._velocity(r) for r in rows]).reshape(-1, 2)

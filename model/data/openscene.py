@@ -48,8 +48,14 @@ import numpy as np
 
 from model.data.agents import T0_INDEX, TIMELINE_START_S, TIMELINE_STEPS, AgentTracks, IDMParams
 from model.data.geometry import Path as RoutePath
-from model.data.geometry import poses_to_global, poses_to_local, rotation, to_local, wrap_angle
-from model.data.navsim import STATIC_NAMES, quaternion_yaw
+from model.data.geometry import (
+    poses_to_global,
+    poses_to_local,
+    quaternion_yaw,
+    rotation,
+    to_local,
+    wrap_angle,
+)
 from model.data.nuplan_map import MapFormatError, MapLibrary, NuPlanMap
 from model.data.roads import RoadMap
 from model.data.sample import FUTURE_TIMES_S, HISTORY_TIMES_S, POSE_TIMES_S, DrivingSample
@@ -60,6 +66,7 @@ from model.types import DRIVING_COMMANDS, EgoStatus
 
 LOG = logging.getLogger(__name__)
 CAMERA = "CAM_F0"
+STATIC_NAMES = {"barrier", "traffic_cone", "czone_sign", "generic_object"}  # OpenScene's static box classes
 KEYFRAME_S = 0.5
 SPLIT_DIRECTORIES = {"navtrain": "trainval", "navtest": "test", "navmini": "mini"}
 # PDM-Closed-style reference (model.data.scene_builder.reference_proposals) on real maps
@@ -306,10 +313,15 @@ def history_decodes(sample: DrivingSample) -> bool:
 
 
 class LoggedCamera:
-    """``FrameSource`` over the scene's CAM_F0 JPEGs (logged poses only), authors' preprocessing."""
+    """``FrameSource`` over a scene's logged front-camera JPEGs (logged poses only): each image is
+    cropped (``crop``), resized bilinearly to the asked size and returned as RGB."""
 
     def __init__(self, paths_by_time: dict[float, Path]) -> None:
         self.paths_by_time = {round(t, 3): p for t, p in paths_by_time.items()}
+
+    def crop(self, bgr: np.ndarray, height: int, width: int) -> np.ndarray:
+        """CAM_F0 as the authors preprocess it: 1080 rows cropped to 1024 (``worlddrive_features.py``)."""
+        return bgr[28:-28] if bgr.shape[0] == 1080 else bgr
 
     def frames(self, times_s, poses, height: int, width: int) -> np.ndarray:
         if poses is not None:
@@ -322,8 +334,7 @@ class LoggedCamera:
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise CorruptImageError(f"cannot decode {path}")
-            if bgr.shape[0] == 1080:
-                bgr = bgr[28:-28]  # 1024 x 1920, as the authors' worlddrive_features.py
+            bgr = self.crop(bgr, height, width)
             images.append(cv2.resize(bgr, (width, height), interpolation=cv2.INTER_LINEAR)[..., ::-1])
         return np.stack(images)
 

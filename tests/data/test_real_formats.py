@@ -108,7 +108,7 @@ def test_map_reader(exported):
     frames = dataset._read_log(dataset.refs[0].log_name)
     current = frames[3]
     origin = np.array([*current["ego2global_translation"][:2], 0.0])
-    from model.data.navsim import quaternion_yaw
+    from model.data.geometry import quaternion_yaw
 
     origin[2] = quaternion_yaw(current["ego2global_rotation"])
     nuplan.crop(origin, set(current["roadblock_ids"]))  # build the trees once
@@ -255,3 +255,10 @@ def test_wrong_map_files(exported, tmp_path):
     )
     with pytest.raises(MapFormatError, match=r"not a nuPlan map, layers \['lane_connectors'"):
         NuPlanMap(partial)
+
+
+def test_quaternion_yaw():
+    from model.data.geometry import quaternion_yaw
+
+    for yaw in (0.0, 0.7, -2.5, 3.1):
+        assert quaternion_yaw([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]) == pytest.approx(yaw)
