@@ -6,7 +6,12 @@ A :class:`WorldDriveConfig` is the architecture (it is what ``config.json`` stor
 30-layer 1920-wide DiT, 512x1024 planner input,
 256x512 world-model input, d=512 8-layer planner decoder, 256 anchors, M=2048, K=5. ``cpu`` keeps
 every stage and shrinks widths and image sizes, so that the service can plan in real time on a CPU
-(its latency budget and the measurements are in the documentation).
+(its latency budget and the measurements are in the documentation). ``paper-mini`` is a test
+configuration: the paper's topology (planner image size twice the world model's, an 8-layer planner
+decoder, 4-layer rewarder decoders, the paper's VAE block count) at tiny widths, so that the paper's
+training path (two caches at two image sizes, its schedules, bf16 autocast, activation checkpointing,
+sharded data parallel) runs in the test suite on a CPU. The paper's 3D RoPE and its second world model
+are architecture parity work that this configuration does not carry yet.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from typing import Any
 
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES
 
-PRESET_NAMES = ("paper", "cpu")
+PRESET_NAMES = ("paper", "cpu", "paper-mini")
 LATENT_CHANNELS = 16  # CogVideoX latent width, both presets
 SPATIAL_COMPRESSION = 8
 TEMPORAL_COMPRESSION = 4
@@ -216,10 +221,46 @@ def cpu_config() -> WorldDriveConfig:
     )
 
 
+def paper_mini_config() -> WorldDriveConfig:
+    """The paper's topology at tiny widths (a test configuration, seconds per training phase on a CPU).
+
+    As ``paper``: the planner sees twice the world model's image size (64x128 against 32x64, so the
+    planner gets 8x16 latents and the rewarder's M = 4 x 8 future queries), an 8-layer planner decoder
+    and 4-layer rewarder decoders, a 4-block VAE, K = 5, 256 anchors, the trajectory only as tokens
+    (no adaLN path). Widths are the smallest that keep every stage.
+    """
+    return WorldDriveConfig(
+        preset="paper-mini",
+        planner_image_size=(64, 128),
+        world_model_image_size=(32, 64),
+        vae_block_out_channels=(4, 8, 8, 8),
+        vae_layers_per_block=1,
+        vae_norm_num_groups=4,
+        vae_scaling_factor=1.0,
+        adapter_hidden=16,
+        num_anchors=256,
+        topk=5,
+        trajectory_hidden=64,
+        trajectory_dim=32,
+        dit_layers=2,
+        dit_heads=2,
+        dit_head_dim=16,
+        dit_time_embed_dim=32,
+        planner_dim=32,
+        planner_decoder=DecoderConfig(layers=8, heads=2, ffn=64, dropout=0.3),
+        scene_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.3),
+        trajectory_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.0),
+        default_simulation_steps=4,
+        max_plan_batch=4,
+    )
+
+
 def get_config(preset: str) -> WorldDriveConfig:
     """The config of a named preset."""
     if preset == "paper":
         return paper_config()
     if preset == "cpu":
         return cpu_config()
+    if preset == "paper-mini":
+        return paper_mini_config()
     raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")

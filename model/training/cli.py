@@ -11,10 +11,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from model.evaluation.cli import DEFAULT_CHECKPOINT
-from model.training.schedule import PHASE_HELP, PHASES, phase_defaults
+from model.presets import PRESET_NAMES
+from model.training.schedule import (
+    LR_SCHEDULES,
+    PHASE_HELP,
+    PHASES,
+    SHARDINGS,
+    describe,
+    phase_defaults,
+)
 
 if TYPE_CHECKING:
     from worlddrive.cli import CommandLine  # the caller: worlddrive.cli.build_cli
@@ -22,24 +30,29 @@ if TYPE_CHECKING:
 DEFAULT_RUN_ROOT = "runs/curriculum"
 
 
+def _schedule_help(phase: str) -> str:
+    """Every preset's default schedule of ``phase``, for --help."""
+    shown = ("cpu", "paper")
+    return "; ".join(f"{preset}: {describe(phase_defaults(preset)[phase])}" for preset in shown)
+
+
 def register(cli: CommandLine) -> None:
-    defaults = phase_defaults()
     for phase, help_text in PHASE_HELP.items():
         parser = cli.add_command(phase, help_text, _train_phase(phase), group="train")
         _add_common(parser)
-        steps, batch, lr = defaults[phase]
         parser.add_argument("--init", default=None, help="checkpoint directory to start from")
         parser.add_argument("--out", required=True, help="checkpoint directory to write")
         parser.add_argument(
             "--run-dir", required=True, help="state.pt, metrics.csv, tensorboard/ of this run"
         )
+        schedule = f"(default: the preset's schedule; {_schedule_help(phase)})"
+        parser.add_argument("--steps", type=_positive, default=None, help=f"optimiser steps {schedule}")
         parser.add_argument(
-            "--steps", type=_positive, default=steps, help=f"optimiser steps (default {steps})"
+            "--epochs", type=float, default=None, help="passes over the rows, in place of --steps"
         )
-        parser.add_argument(
-            "--batch-size", type=_positive, default=batch, help=f"per replica (default {batch})"
-        )
-        parser.add_argument("--lr", type=float, default=lr, help=f"peak learning rate (default {lr})")
+        parser.add_argument("--batch-size", type=_positive, default=None, help="rows per replica")
+        parser.add_argument("--lr", type=float, default=None, help="peak learning rate")
+        parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=None, help="after the warm-up")
         _add_phase_knobs(parser, phase)
 
     everything = cli.add_command(
@@ -52,14 +65,23 @@ def register(cli: CommandLine) -> None:
     everything.add_argument(
         "--run-root", default=DEFAULT_RUN_ROOT, help=f"phase run dirs (default {DEFAULT_RUN_ROOT})"
     )
-    for phase, (steps, batch, _) in defaults.items():
+    for phase in PHASES:
         flag = phase.replace("-", "_")
-        everything.add_argument(f"--{phase}-steps", dest=f"{flag}_steps", type=_positive, default=steps)
-        everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=batch)
+        everything.add_argument(
+            f"--{phase}-steps",
+            dest=f"{flag}_steps",
+            type=_positive,
+            default=None,
+            help=f"default: the preset's ({_schedule_help(phase)})",
+        )
+        everything.add_argument(f"--{phase}-batch-size", dest=f"{flag}_batch", type=_positive, default=None)
     for phase in PHASES:
         _add_phase_knobs(everything, phase, curriculum=True)
     everything.add_argument(
-        "--planner-warmup-steps", type=int, default=50, help="planner LR warm-up (default 50)"
+        "--planner-warmup-steps",
+        type=int,
+        default=None,
+        help="planner LR warm-up (default: cpu 50 steps, paper its schedule's 10 epochs)",
     )
     # The shipped CPU run: futures of all rows, rewarder candidates for the first 1500.
     everything.set_defaults(rewarder_samples=1500)
@@ -87,7 +109,7 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--split", default=None, help="training split (default: train, or navtrain for --data navsim:ROOT)"
     )
-    parser.add_argument("--preset", choices=("cpu", "paper"), default="cpu")
+    parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
     parser.add_argument("--cache-dir", default="runs/cache", help="frame/latent caches (default runs/cache)")
     parser.add_argument(
         "--anchors-cache-dir", default="var/cache", help="benchmark anchors (shared with eval)"
@@ -123,7 +145,29 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint-every", type=_positive, default=100)
     parser.add_argument("--log-every", type=_positive, default=10)
-    parser.add_argument("--warmup-steps", type=int, default=0)
+    parser.add_argument(
+        "--warmup-steps", type=int, default=None, help="linear LR warm-up (default: the schedule's)"
+    )
+    parser.add_argument(
+        "--bf16",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="bf16 autocast (auto: the preset's rule; paper: where bf16 is fast, i.e. CUDA or AMX / "
+        "AVX512-BF16 CPUs; cpu: off)",
+    )
+    parser.add_argument(
+        "--activation-checkpointing",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="recompute the DiT blocks' activations in the backward pass (auto: on for paper presets)",
+    )
+    parser.add_argument(
+        "--sharding",
+        choices=("auto", *SHARDINGS),
+        default="auto",
+        help="the world-model phase under torchrun: fsdp (FSDP2, the DiT sharded) or ddp "
+        "(auto: fsdp for paper presets)",
+    )
     parser.add_argument(
         "--stop-after", type=_positive, default=None, help="save and stop at this step (rerun to continue)"
     )
@@ -189,14 +233,63 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str, curriculum: bo
         )
 
 
+_SWITCH = {"auto": None, "on": True, "off": False}
+
+
 def _options(args: argparse.Namespace, **overrides):
+    """PhaseOptions from the arguments; schedule arguments left at None are filled in later."""
     from model.training.curriculum import PhaseOptions
 
     fields = PhaseOptions.__dataclass_fields__
-    values = {name: getattr(args, name) for name in fields if hasattr(args, name)}
+    schedule = {"steps", "batch_size", "lr", "lr_schedule", "warmup_steps", "epochs", "warmup_epochs"}
+    values = {name: getattr(args, name) for name in fields if hasattr(args, name) and name not in schedule}
     values["data"] = str(values.get("data", "procedural"))
+    values["bf16"] = _SWITCH[args.bf16]
+    values["activation_checkpointing"] = _SWITCH[args.activation_checkpointing]
+    values["sharding"] = None if args.sharding == "auto" else args.sharding
     values.update(overrides)
     return PhaseOptions(**values)
+
+
+def phase_options(args: argparse.Namespace, phase: str):
+    """A single phase's options: the preset's schedule of ``phase`` with the given arguments over it
+    (``--steps`` replaces an epoch count, ``--warmup-steps`` a warm-up in epochs)."""
+    from dataclasses import replace
+
+    options = _options(args).with_schedule(phase_defaults(args.preset)[phase])
+    changes: dict[str, object] = {}
+    if args.steps is not None:
+        changes.update(steps=args.steps, epochs=None, warmup_epochs=None)
+    if args.epochs is not None:
+        changes.update(epochs=args.epochs)
+    if args.warmup_steps is not None:
+        changes.update(warmup_steps=args.warmup_steps, warmup_epochs=None)
+    for name in ("batch_size", "lr", "lr_schedule"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
+    return replace(options, **changes)
+
+
+def curriculum_plan(args: argparse.Namespace):
+    """``train all``'s plan: the preset's schedules with the given per-phase steps and batch sizes."""
+    from dataclasses import replace
+
+    from model.training.curriculum import CurriculumPlan
+
+    plan = CurriculumPlan.for_preset(args.preset)
+    changes: dict[str, Any] = {}
+    for phase in PHASES:
+        flag = phase.replace("-", "_")
+        schedule = plan.schedule(phase)
+        steps, batch = getattr(args, f"{flag}_steps"), getattr(args, f"{flag}_batch")
+        if steps is not None:
+            schedule = schedule._replace(steps=steps, epochs=None, warmup_epochs=None)
+        if batch is not None:
+            schedule = schedule._replace(batch_size=batch)
+        changes[flag] = schedule
+    if args.planner_warmup_steps is not None:
+        changes["planner_warmup"] = args.planner_warmup_steps
+    return replace(plan, **changes)
 
 
 def _refuse_unscoreable(args: argparse.Namespace) -> bool:
@@ -220,7 +313,7 @@ def _train_phase(phase: str):
             return 2
 
         set_threads(args.threads)
-        summary = run_phase(phase, _options(args))
+        summary = run_phase(phase, phase_options(args, phase))
         # Under torchrun every rank returns the same summary; one prints it (two would interleave).
         if is_main_process():
             print(json.dumps({"phase": phase, **summary}, default=str))
@@ -230,21 +323,14 @@ def _train_phase(phase: str):
 
 
 def _train_all(args: argparse.Namespace) -> int:
-    from model.training.curriculum import CurriculumPlan, run_curriculum, set_threads
+    from model.training.curriculum import run_curriculum, set_threads
     from model.training.distributed import is_main_process
 
     if _refuse_unscoreable(args):
         return 2
     set_threads(args.threads)
-    lr = {phase: schedule.lr for phase, schedule in phase_defaults().items()}
-    plan = CurriculumPlan(
-        vae=(args.vae_steps, args.vae_batch, lr["vae"]),
-        world_model=(args.world_model_steps, args.world_model_batch, lr["world-model"]),
-        planner=(args.planner_steps, args.planner_batch, lr["planner"]),
-        planner_warmup=args.planner_warmup_steps,
-        rewarder=(args.rewarder_steps, args.rewarder_batch, lr["rewarder"]),
-    )
-    base = _options(args, out=args.out, run_dir=args.run_root)
+    plan = curriculum_plan(args)
+    base = _options(args, out=args.out, run_dir=args.run_root, warmup_steps=args.warmup_steps or 0)
     results = run_curriculum(base, plan, args.out, args.run_root)
     total = sum(r.get("wall_seconds", 0.0) for r in results.values())
     if is_main_process():

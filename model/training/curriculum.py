@@ -6,11 +6,22 @@ writes a checkpoint directory ``out``. Shared inputs are built on demand and cac
 ``cache_dir``: the frame cache (rendered frames, per-anchor PDM targets), the latent cache of the
 current VAE, and the rewarder's candidates. Under torchrun only rank 0 builds caches and writes
 checkpoints; every rank trains its slice of each batch.
+
+Two image sizes: the world model (TA-DiT) and the rewarder's L_align targets work at the preset's
+``world_model_image_size``, the planner (and the rewarder, which reads the planner's visual tokens)
+at its ``planner_image_size``. The full frame cache and its latents are at the world-model size; a
+second, history-only frame cache and its latents are at the planner size. A preset whose two sizes
+are equal (``cpu``) uses the one cache for both, exactly as before the split.
+
+Schedules and the training engine (bf16 autocast, activation checkpointing of the DiT blocks, FSDP2
+sharding of the DiT under torchrun) default per preset (:mod:`model.training.schedule`); a phase's
+options override them.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, replace
@@ -23,16 +34,18 @@ from model.data.sources import DEFAULT_TRAIN_SPLIT, as_spec, data_anchors
 from model.evaluation.anchors import train_anchors
 from model.presets import get_config
 from model.rewarder import FutureAwareRewarder
+from model.training import sharding
 from model.training.common import check_vocabulary, load_model, save_model
 from model.training.distributed import DistributedContext, barrier, setup, teardown
-from model.training.frame_cache import build_frame_cache
-from model.training.latent_cache import build_latent_cache
+from model.training.frame_cache import FrameCache, build_frame_cache
+from model.training.latent_cache import LatentCache, build_latent_cache
 from model.training.planner_phase import PlannerObjective, prepare_planner
 from model.training.rewarder_phase import RewarderObjective, prepare_candidates
-from model.training.schedule import PHASES, phase_defaults
-from model.training.trainer import TrainConfig, train
+from model.training.schedule import PHASES, PhaseDefaults, phase_defaults, training_runtime
+from model.training.trainer import Objective, TrainConfig, train
 from model.training.vae_phase import VAEObjective
 from model.training.world_model_phase import WorldModelObjective
+from model.worlddrive import WorldDrive, fast_bf16
 
 
 @dataclass(frozen=True)
@@ -75,21 +88,73 @@ class PhaseOptions:
     stop_after: int | None = None  # save and stop at this step (continue with a rerun)
     data: str = "procedural"  # model.data.sources: procedural, navsim:ROOT
     split: str | None = None  # training split; None: the source's (train, navtrain)
+    # Schedule and engine (defaults per preset: model.training.schedule).
+    lr_schedule: str = "cosine"  # "cosine" or "constant"
+    epochs: float | None = None  # when set, replaces ``steps``: passes over the phase's rows
+    warmup_epochs: float | None = None  # when set, replaces ``warmup_steps``
+    bf16: bool | None = None  # bf16 autocast; None: the preset's (TRAINING_RUNTIME) on this device
+    activation_checkpointing: bool | None = None  # DiT blocks; None: the preset's
+    sharding: str | None = None  # world-model phase under torchrun: ddp or fsdp; None: the preset's
 
     @property
     def train_split(self) -> str:
         return self.split or DEFAULT_TRAIN_SPLIT[as_spec(self.data).kind]
 
-    def train_config(self) -> TrainConfig:
+    def with_schedule(self, defaults: PhaseDefaults) -> PhaseOptions:
+        """These options with a phase's schedule (steps or epochs, batch, lr, warm-up, decay)."""
+        return replace(
+            self,
+            steps=defaults.steps,
+            batch_size=defaults.batch_size,
+            lr=defaults.lr,
+            lr_schedule=defaults.lr_schedule,
+            warmup_steps=defaults.warmup_steps,
+            epochs=defaults.epochs,
+            warmup_epochs=defaults.warmup_epochs if defaults.epochs is not None else None,
+        )
+
+    def use_bf16(self, device: torch.device) -> bool:
+        """bf16 autocast for this run: the option, else the preset's rule (``auto``: where
+        :func:`model.worlddrive.fast_bf16` holds)."""
+        if self.bf16 is not None:
+            return self.bf16
+        return training_runtime(self.preset).bf16 == "auto" and fast_bf16(device)
+
+    def train_config(
+        self, rows: int | None = None, replicas: int = 1, sharding: str = "ddp", bf16: bool = False
+    ) -> TrainConfig:
+        """The trainer's settings; epochs (if set) become steps for ``rows`` rows and ``replicas``."""
+        steps, warmup = self.steps, self.warmup_steps
+        if self.epochs is not None or self.warmup_epochs is not None:
+            if rows is None:
+                raise ValueError("epoch-based schedules need the number of rows")
+            per_epoch = rows / (self.batch_size * replicas)
+            if self.epochs is not None:
+                steps = max(1, math.ceil(self.epochs * per_epoch))
+            if self.warmup_epochs is not None:
+                warmup = math.ceil(self.warmup_epochs * per_epoch)
         return TrainConfig(
-            steps=self.steps,
+            steps=steps,
             batch_size=self.batch_size,
             lr=self.lr,
-            warmup_steps=self.warmup_steps,
+            warmup_steps=warmup,
             checkpoint_every=self.checkpoint_every,
             log_every=self.log_every,
             seed=self.seed,
+            lr_schedule=self.lr_schedule,
+            bf16=bf16,
+            sharding=sharding,
         )
+
+
+@dataclass(frozen=True)
+class PhaseInputs:
+    """What a phase reads: the full frame cache and its latents at the world-model size, and the
+    history latents at the planner size (the same object when the two sizes are equal)."""
+
+    frames: FrameCache
+    latents: LatentCache
+    planner_latents: LatentCache
 
 
 def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
@@ -110,33 +175,36 @@ def benchmark_anchors(options: PhaseOptions) -> np.ndarray:
     )
 
 
-def _frames(options: PhaseOptions, context: DistributedContext, anchors: np.ndarray):
-    size = get_config(options.preset).world_model_image_size
-    if context.is_main:
-        build_frame_cache(
+def _frames(
+    options: PhaseOptions,
+    context: DistributedContext,
+    anchors: np.ndarray,
+    size: tuple[int, int] | None = None,
+    contents: str = "full",
+) -> FrameCache:
+    """The frame cache at ``size`` (default: the world-model size); rank 0 builds it."""
+    size = get_config(options.preset).world_model_image_size if size is None else size
+
+    def build(workers: int, progress: bool) -> FrameCache:
+        return build_frame_cache(
             options.cache_dir,
             options.train_split,
             options.train_samples,
             size,
             anchors,
-            options.workers,
-            options.progress,
+            workers,
+            progress,
             data=options.data,
+            contents=contents,
         )
+
+    if context.is_main:
+        build(options.workers, options.progress)
     barrier(context)
-    return build_frame_cache(
-        options.cache_dir,
-        options.train_split,
-        options.train_samples,
-        size,
-        anchors,
-        1,
-        False,
-        data=options.data,
-    )
+    return build(1, False)
 
 
-def _latents(options: PhaseOptions, context: DistributedContext, model, frames):
+def _latents(options: PhaseOptions, context: DistributedContext, model, frames) -> LatentCache:
     if context.is_main:
         build_latent_cache(
             model, frames, options.cache_dir, options.future_samples, progress=options.progress
@@ -145,10 +213,19 @@ def _latents(options: PhaseOptions, context: DistributedContext, model, frames):
     return build_latent_cache(model, frames, options.cache_dir, options.future_samples, progress=False)
 
 
-def _train(objective, options: PhaseOptions, context: DistributedContext, name: str) -> dict:
+def _train(
+    objective: Objective,
+    options: PhaseOptions,
+    context: DistributedContext,
+    name: str,
+    sharding_mode: str = "ddp",
+) -> dict:
+    config = options.train_config(
+        objective.dataset_size, context.world_size, sharding_mode, options.use_bf16(context.device)
+    )
     return train(
         objective,
-        options.train_config(),
+        config,
         options.run_dir,
         context,
         resume=options.resume,
@@ -156,6 +233,29 @@ def _train(objective, options: PhaseOptions, context: DistributedContext, name: 
         description=name,
         stop_after=options.stop_after,
     )
+
+
+def _unsharded(model: WorldDrive, objective: Objective) -> WorldDrive:
+    """``model`` itself, or, when FSDP sharded ``objective`` (part of it), a plain copy of the model
+    with the full weights gathered (every replica calls it; every replica gets the copy)."""
+    if not sharding.is_sharded(objective):
+        return model
+    state = {
+        name: value for name, value in model.state_dict().items() if not sharding.is_sharded_tensor(value)
+    }
+    state.update(sharding.gathered_state(objective))  # the objective's keys are the model's
+    with torch.device("meta"):
+        plain = WorldDrive(model.config, model.vocabulary)
+    plain.to_empty(device="cpu")
+    plain.load_state_dict(state, strict=True)
+    persistent = set(state)
+    originals = dict(model.named_buffers())
+    for name, buffer in plain.named_buffers():  # non-persistent buffers: recomputed constants
+        if name not in persistent:
+            buffer.copy_(sharding.full_tensor(originals[name]).cpu())
+    plain.release = dict(model.release)
+    plain.set_autocast(model.vae_bf16, model.network_bf16)
+    return plain.eval()
 
 
 def _finish(options: PhaseOptions, context: DistributedContext, model, phase: str, summary: dict) -> dict:
@@ -182,29 +282,45 @@ def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
     return _finish(options, context, model, "vae", summary)
 
 
-def _load_with_latents(options: PhaseOptions, context: DistributedContext):
-    """The ``init`` model (checked against the benchmark vocabulary), the frame cache and its latents."""
+def _load_with_latents(options: PhaseOptions, context: DistributedContext) -> tuple[WorldDrive, PhaseInputs]:
+    """The ``init`` model (checked against the benchmark vocabulary) and the phase's caches."""
     anchors = benchmark_anchors(options)
     model = load_model(options.init, options.preset, options.seed, anchors)
     check_vocabulary(model, anchors)
     frames = _frames(options, context, anchors)
-    return model, frames, _latents(options, context, model, frames)
+    latents = _latents(options, context, model, frames)
+    planner_latents = latents
+    if model.planner_image_size != model.world_model_image_size:
+        history = _frames(options, context, anchors, model.planner_image_size, contents="history")
+        planner_latents = _latents(options, context, model, history)
+    return model, PhaseInputs(frames, latents, planner_latents)
 
 
 def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
-    """TA-DWM on latents of the (frozen) VAE of ``init``."""
-    model, frames, latents = _load_with_latents(options, context)
+    """TA-DWM on latents of the (frozen) VAE of ``init``, at the world-model size."""
+    model, inputs = _load_with_latents(options, context)
     if options.trajectory_adaln:
         model.enable_trajectory_adaln()
+    runtime = training_runtime(options.preset)
+    checkpointing = (
+        runtime.activation_checkpointing
+        if options.activation_checkpointing is None
+        else options.activation_checkpointing
+    )
     objective = WorldModelObjective(
         model,
-        latents,
-        frames,
+        inputs.latents,
+        inputs.frames,
         options.counterfactual_fraction,
         options.seed,
         train_adapter=not options.keep_planner,
+        activation_checkpointing=checkpointing,
     )
-    summary = _train(objective, options, context, "world-model")
+    mode = runtime.dit_sharding if options.sharding is None else options.sharding
+    summary = _train(objective, options, context, "world-model", mode)
+    summary["activation_checkpointing"] = checkpointing
+    objective.release()
+    model = _unsharded(model, objective)
     if not options.keep_planner:
         # The planner starts from the trained encoders (its inherited copies; refreshed by the planner
         # phase too).
@@ -216,35 +332,36 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
 
 def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:
     """The planner with L_plan on frozen inherited (or re-initialised, trainable) encoders."""
-    model, frames, latents = _load_with_latents(options, context)
+    model, inputs = _load_with_latents(options, context)
     prepare_planner(model, options.representation, options.seed, options.reinit_planner)
-    objective = PlannerObjective(model, latents, frames, options.representation)
+    objective = PlannerObjective(model, inputs.planner_latents, inputs.frames, options.representation)
     summary = _train(objective, options, context, "planner")
     return _finish(options, context, model, "planner", summary)
 
 
 def run_rewarder(options: PhaseOptions, context: DistributedContext) -> dict:
     """The Future-aware Rewarder on candidates from the frozen planner of ``init``."""
-    model, frames, latents = _load_with_latents(options, context)
+    model, inputs = _load_with_latents(options, context)
     candidates_dir = Path(options.candidates_dir or Path(options.run_dir) / "candidates")
     if context.is_main:
         prepare_candidates(
             model,
-            latents,
-            frames,
+            inputs.latents,
+            inputs.frames,
             candidates_dir,
             count=options.rewarder_samples,
             seed=options.seed,
             workers=options.workers,
             progress=options.progress,
             sampling=options.candidate_sampling,
+            planner_latents=inputs.planner_latents,
         )
     barrier(context)
     if options.reinit_rewarder:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(options.seed)
             model.rewarder.load_state_dict(FutureAwareRewarder(model.config).state_dict())
-    objective = RewarderObjective(model, latents, candidates_dir, options.align_weight)
+    objective = RewarderObjective(model, inputs.planner_latents, candidates_dir, options.align_weight)
     summary = _train(objective, options, context, "rewarder")
     return _finish(options, context, model, "rewarder", summary)
 
@@ -264,49 +381,67 @@ def run_phase(phase: str, options: PhaseOptions) -> dict:
         teardown(context)
 
 
-_DEFAULTS = phase_defaults()
+def _as_defaults(value: PhaseDefaults | tuple) -> PhaseDefaults:
+    return value if isinstance(value, PhaseDefaults) else PhaseDefaults(*value)
 
 
 @dataclass(frozen=True)
 class CurriculumPlan:
-    """Per-phase (steps, batch size, learning rate) of ``train all``; the defaults are the one table
-    of per-phase defaults, :func:`model.training.schedule.phase_defaults`, which the CLI shows too."""
+    """Per-phase schedules of ``train all`` (:class:`model.training.schedule.PhaseDefaults`, or
+    ``(steps, batch size, lr)`` tuples); the defaults are the ``cpu`` preset's entries of the one
+    table of per-phase defaults, :func:`model.training.schedule.phase_defaults`, which the CLI shows
+    too (:meth:`for_preset` takes another preset's)."""
 
-    vae: tuple[int, int, float] = _DEFAULTS["vae"]
-    world_model: tuple[int, int, float] = _DEFAULTS["world-model"]
-    planner: tuple[int, int, float] = _DEFAULTS["planner"]
-    rewarder: tuple[int, int, float] = _DEFAULTS["rewarder"]
-    planner_warmup: int = 50  # linear warm-up steps of the planner (the other phases use base.warmup_steps)
+    vae: PhaseDefaults = phase_defaults()["vae"]
+    world_model: PhaseDefaults = phase_defaults()["world-model"]
+    planner: PhaseDefaults = phase_defaults()["planner"]
+    rewarder: PhaseDefaults = phase_defaults()["rewarder"]
+    # Linear warm-up steps of the planner; None: the planner schedule's own warm-up. (The other
+    # phases use their schedule's warm-up, or base.warmup_steps when it has none.)
+    planner_warmup: int | None = 50
+
+    def __post_init__(self) -> None:
+        for name in ("vae", "world_model", "planner", "rewarder"):
+            object.__setattr__(self, name, _as_defaults(getattr(self, name)))
+
+    @classmethod
+    def for_preset(cls, preset: str) -> CurriculumPlan:
+        """The preset's schedules; ``cpu`` keeps its 50-step planner warm-up of ``train all``."""
+        table = phase_defaults(preset)
+        return cls(
+            vae=table["vae"],
+            world_model=table["world-model"],
+            planner=table["planner"],
+            rewarder=table["rewarder"],
+            planner_warmup=50 if preset == "cpu" else None,
+        )
+
+    def schedule(self, phase: str) -> PhaseDefaults:
+        return getattr(self, phase.replace("-", "_"))
 
 
 def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root: str) -> dict[str, dict]:
-    """VAE -> world model -> planner -> rewarder, each phase's checkpoint the next one's init."""
+    """VAE (``cpu`` only) -> world model -> planner -> rewarder, each phase's checkpoint the next
+    one's init."""
     context = setup(base.device)
     results: dict[str, dict] = {}
     try:
         init = base.init
-        steps = {
-            "vae": plan.vae,
-            "world-model": plan.world_model,
-            "planner": plan.planner,
-            "rewarder": plan.rewarder,
-        }
         for phase in PHASES:
             if phase == "vae" and base.preset != "cpu":
                 continue
-            count, batch, lr = steps[phase]
+            schedule = plan.schedule(phase)
             phase_out = out if phase == "rewarder" else str(Path(run_root) / phase / "checkpoint")
-            warmup = plan.planner_warmup if phase == "planner" else base.warmup_steps
             options = replace(
-                base,
-                warmup_steps=warmup,
+                base.with_schedule(schedule),
                 init=init,
                 out=phase_out,
                 run_dir=str(Path(run_root) / phase),
-                steps=count,
-                batch_size=batch,
-                lr=lr,
             )
+            if phase == "planner" and plan.planner_warmup is not None:
+                options = replace(options, warmup_steps=plan.planner_warmup, warmup_epochs=None)
+            elif not schedule.warmup_steps and schedule.warmup_epochs is None:
+                options = replace(options, warmup_steps=base.warmup_steps)
             started = time.perf_counter()
             summary = RUNNERS[phase](options, context)
             summary["wall_seconds"] = time.perf_counter() - started

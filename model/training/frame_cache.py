@@ -13,6 +13,12 @@ it stores (``.npy`` memory maps in one directory):
   scorer's sub-scores of every anchor (``model.evaluation.anchors.anchor_targets``), the planner's
   simulation targets.
 
+A cache of ``contents="history"`` holds the ``history`` array only: the planner's input frames at the
+planner's image size when it differs from the world model's (the ``paper`` preset: 512x1024 against
+256x512). Everything else (futures, trajectories, PDM targets) is read from the full cache of the
+same rows at the world-model size, so no future is rendered or stored at the larger size and no
+anchor is scored twice.
+
 Building is parallel (a process pool) and resumable: ``done.npy`` marks finished rows, so an
 interrupted build continues where it stopped. ``meta.json`` names what the cache holds; opening a
 directory whose meta disagrees with the request is an error rather than a silent mix.
@@ -36,6 +42,7 @@ from model.evaluation.anchors import anchor_targets, counterfactual_anchor
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES, NUM_POSES, SIM_KEYS
 
 CACHE_VERSION = 1
+CONTENTS = ("full", "history")
 NUM_SIM_TARGETS = len(SIM_KEYS)
 FLUSH_EVERY = 64
 
@@ -52,6 +59,7 @@ class CacheSpec:
     anchors_sha1: str
     version: int = CACHE_VERSION
     data: str = "procedural"  # model.data.sources.DataSpec: "procedural", "navsim:ROOT", ...
+    contents: str = "full"  # "full": every array of array_layout; "history": the history frames only
 
 
 def anchors_fingerprint(anchors: np.ndarray) -> str:
@@ -63,8 +71,13 @@ def anchors_fingerprint(anchors: np.ndarray) -> str:
 def array_layout(spec: CacheSpec) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Name -> (shape, dtype) of every array of a cache."""
     n, h, w = spec.count, spec.height, spec.width
+    history: dict[str, tuple[tuple[int, ...], np.dtype]] = {
+        "history": ((n, NUM_HISTORY_FRAMES, h, w, 3), np.dtype(np.uint8))
+    }
+    if spec.contents == "history":
+        return history
     return {
-        "history": ((n, NUM_HISTORY_FRAMES, h, w, 3), np.dtype(np.uint8)),
+        **history,
         "future": ((n, NUM_FUTURE_FRAMES, h, w, 3), np.dtype(np.uint8)),
         "cf_future": ((n, NUM_FUTURE_FRAMES, h, w, 3), np.dtype(np.uint8)),
         "cf_trajectory": ((n, NUM_POSES, 3), np.dtype(np.float32)),
@@ -76,14 +89,23 @@ def array_layout(spec: CacheSpec) -> dict[str, tuple[tuple[int, ...], np.dtype]]
 
 
 def render_sample(
-    split: str, index: int, height: int, width: int, anchors: np.ndarray, data: str = "procedural"
+    split: str,
+    index: int,
+    height: int,
+    width: int,
+    anchors: np.ndarray,
+    data: str = "procedural",
+    contents: str = "full",
 ) -> dict[str, np.ndarray]:
-    """Every cached array of one sample (generated, rendered and PDM-scored here).
+    """Every cached array of one sample (generated, rendered and PDM-scored here); with ``contents``
+    "history" only its history frames (nothing is scored).
 
     Logged camera frames cannot be re-rendered along another trajectory: for a real source
     (``data`` other than procedural) the counterfactual row is the expert and its logged future.
     """
     sample = make_sample(split, index) if data == "procedural" else sample_at(data, split, index)
+    if contents == "history":
+        return {"history": sample.history_frames(height, width)}
     expert = sample.expert_trajectory.astype(np.float32)
     anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
     future = sample.future_frames(height, width)
@@ -107,22 +129,37 @@ def render_sample(
 _WORKER_STATE: dict = {}
 
 
-def _init_worker(split: str, height: int, width: int, anchors: np.ndarray, data: str = "procedural") -> None:
+def _init_worker(
+    split: str,
+    height: int,
+    width: int,
+    anchors: np.ndarray,
+    data: str = "procedural",
+    contents: str = "full",
+) -> None:
     torch.set_num_threads(1)
-    _WORKER_STATE.update(split=split, height=height, width=width, anchors=anchors, data=data)
+    _WORKER_STATE.update(
+        split=split, height=height, width=width, anchors=anchors, data=data, contents=contents
+    )
 
 
 def _render_in_worker(index: int) -> tuple[int, dict[str, np.ndarray]]:
     state = _WORKER_STATE
     return index, render_sample(
-        state["split"], index, state["height"], state["width"], state["anchors"], state["data"]
+        state["split"],
+        index,
+        state["height"],
+        state["width"],
+        state["anchors"],
+        state["data"],
+        state["contents"],
     )
 
 
 class FrameCache:
     """Read access to a built cache directory: ``cache.history[i]`` etc. are memory-mapped arrays."""
 
-    # One memory-mapped array per name of ``array_layout``.
+    # One memory-mapped array per name of ``array_layout`` (only ``history`` in a history cache).
     history: np.ndarray
     future: np.ndarray
     cf_future: np.ndarray
@@ -154,6 +191,8 @@ def cache_directory(base: str | Path, spec: CacheSpec) -> Path:
     name = f"{spec.split}-{spec.count}-{spec.height}x{spec.width}-a{spec.num_anchors}-{spec.anchors_sha1}"
     if spec.data != "procedural":
         name = f"{as_spec(spec.data).key}-{Path(spec.split).stem}-{name.split('-', 1)[1]}"
+    if spec.contents != "full":
+        name = f"{name}-{spec.contents}"
     return Path(base) / name
 
 
@@ -166,13 +205,25 @@ def build_frame_cache(
     workers: int = 2,
     progress: bool = True,
     data: str = "procedural",
+    contents: str = "full",
 ) -> FrameCache:
     """Build (or finish building) the cache of ``split[0:count]`` of ``data`` and open it (a real split:
-    at most all its samples). Idempotent."""
+    at most all its samples). Idempotent. ``contents``: "full", or "history" (see the module)."""
+    if contents not in CONTENTS:
+        raise ValueError(f"contents must be one of {list(CONTENTS)}, got {contents!r}")
     anchors = np.asarray(anchors, dtype=np.float32)
     data = str(data)
     count = split_size(data, split, count)
-    spec = CacheSpec(split, count, size[0], size[1], len(anchors), anchors_fingerprint(anchors), data=data)
+    spec = CacheSpec(
+        split,
+        count,
+        size[0],
+        size[1],
+        len(anchors),
+        anchors_fingerprint(anchors),
+        data=data,
+        contents=contents,
+    )
     root = cache_directory(base, spec)
     root.mkdir(parents=True, exist_ok=True)
     meta_path = root / "meta.json"
@@ -203,12 +254,13 @@ def build_frame_cache(
                 _flush(arrays, done, done_path)
 
         if workers <= 1:
-            _init_worker(split, size[0], size[1], anchors, data)
+            _init_worker(split, size[0], size[1], anchors, data, contents)
             for finished, index in enumerate(todo, 1):
                 store(*_render_in_worker(index), finished)
         else:
             context = multiprocessing.get_context("spawn")
-            with context.Pool(workers, _init_worker, (split, size[0], size[1], anchors, data)) as pool:
+            initargs = (split, size[0], size[1], anchors, data, contents)
+            with context.Pool(workers, _init_worker, initargs) as pool:
                 results = pool.imap_unordered(_render_in_worker, todo, chunksize=4)
                 for finished, (index, row) in enumerate(results, 1):
                     store(index, row, finished)

@@ -3,7 +3,9 @@
 - ``history`` (N, 2, 16, h, w): ``vae.encode_history`` of the 4 history frames (cached zero chunk);
 - ``future`` and ``cf_future`` (F, 3, 16, h, w): ``vae.encode_video`` of the expert's and the
   counterfactual's 9 true future frames, for the first F <= N rows (the world model's targets;
-  encoding futures is the costly part on a CPU, so F may be smaller than N).
+  encoding futures is the costly part on a CPU, so F may be smaller than N). A history-only frame
+  cache (the planner-size cache, ``FrameCache`` ``contents="history"``) gives F = 0 and no future
+  arrays.
 
 Latents are posterior means times the scaling factor, encoded with the VAE precision the model
 serves with (``default_precision``), so training sees what inference computes. The directory name
@@ -51,8 +53,12 @@ class LatentCache:
         if not done.all():
             raise ValueError(f"{self.root}: latent cache is incomplete")
         self.history = np.load(self.root / "history.npy", mmap_mode="r")
-        self.future = np.load(self.root / "future.npy", mmap_mode="r")
-        self.cf_future = np.load(self.root / "cf_future.npy", mmap_mode="r")
+        if self.future_count:
+            self.future = np.load(self.root / "future.npy", mmap_mode="r")
+            self.cf_future = np.load(self.root / "cf_future.npy", mmap_mode="r")
+        else:  # a history-only cache
+            empty = np.zeros((0, *self.history.shape[1:]), dtype=np.float32)
+            self.future = self.cf_future = empty
 
     def __len__(self) -> int:
         return int(self.meta["count"])
@@ -73,14 +79,15 @@ def build_latent_cache(
     """Encode ``frames`` with ``model.vae`` into ``base/<frame cache>-vae<hash>-f<F>`` and open it."""
     count = len(frames)
     future_count = count if future_count is None else min(int(future_count), count)
+    if frames.spec.contents == "history":
+        future_count = 0
     root = Path(base) / f"{frames.root.name}-vae{vae_fingerprint(model)}-f{future_count}"
     root.mkdir(parents=True, exist_ok=True)
     latent_h, latent_w = frames.spec.height // 8, frames.spec.width // 8
-    shapes = {
-        "history": (count, HISTORY_LATENT_FRAMES, LATENT_CHANNELS, latent_h, latent_w),
-        "future": (future_count, FUTURE_LATENT_FRAMES, LATENT_CHANNELS, latent_h, latent_w),
-        "cf_future": (future_count, FUTURE_LATENT_FRAMES, LATENT_CHANNELS, latent_h, latent_w),
-    }
+    shapes = {"history": (count, HISTORY_LATENT_FRAMES, LATENT_CHANNELS, latent_h, latent_w)}
+    if future_count:
+        for name in ("future", "cf_future"):
+            shapes[name] = (future_count, FUTURE_LATENT_FRAMES, LATENT_CHANNELS, latent_h, latent_w)
     chunks = [(start, min(start + batch_size, count)) for start in range(0, count, batch_size)]
     done_path = root / "done.npy"
     if not done_path.is_file():

@@ -63,7 +63,11 @@ def prepare_planner(model: WorldDrive, representation: str, seed: int = 0, reini
 
 
 class PlannerObjective(Objective):
-    """L_plan over cached history latents, ego status, expert and per-anchor PDM targets."""
+    """L_plan over cached history latents, ego status, expert and per-anchor PDM targets.
+
+    ``latents``: history latents at the planner's image size; ``frames``: the full frame cache of
+    the same rows (ego status, expert, PDM targets), which is at the world-model size.
+    """
 
     def __init__(
         self, model: WorldDrive, latents: LatentCache, frames: FrameCache, representation: str = "inherited"

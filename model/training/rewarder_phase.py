@@ -97,10 +97,14 @@ def prepare_candidates(
     workers: int = 2,
     progress: bool = True,
     sampling: str = "paper",
+    planner_latents: LatentCache | None = None,
 ) -> Path:
     """Write the rewarder's candidates and targets for rows ``0 .. count-1`` into ``out_dir``.
 
-    Candidates already there are reused when their count and sampling match, else computed again.
+    ``latents``: history latents at the world-model size (the TA-DiT's input for the L_align
+    targets); ``planner_latents``: the same rows at the planner size (the planner's input; None:
+    ``latents``, when the two sizes are equal). Candidates already there are reused when their count
+    and sampling match, else computed again.
     """
     if sampling not in CANDIDATE_SAMPLINGS:
         raise ValueError(f"sampling must be one of {CANDIDATE_SAMPLINGS}, got {sampling!r}")
@@ -113,6 +117,7 @@ def prepare_candidates(
             return out
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
+    planner_latents = latents if planner_latents is None else planner_latents
     latent_shape = latents.history.shape[2:]
     result = {
         "anchors": np.zeros((count, NUM_CANDIDATES, NUM_POSES, 3), np.float32),
@@ -128,10 +133,13 @@ def prepare_candidates(
     try:
         for start in range(0, count, batch_size):
             rows = np.arange(start, min(start + batch_size, count))
-            history = torch.from_numpy(np.stack([latents.history[i] for i in rows])).to(model.device)
+            history = torch.from_numpy(np.stack([planner_latents.history[i] for i in rows]))
             ego = torch.from_numpy(np.stack([frames.ego[i] for i in rows])).to(model.device)
-            adapted = model.adapter(history)
+            adapted = model.adapter(history.to(model.device))
             top = select_top_k(model.planner(adapted, ego), model.anchors, POOL_SIZE)
+            if planner_latents is not latents:  # the TA-DiT reads the world-model size
+                world = torch.from_numpy(np.stack([latents.history[i] for i in rows]))
+                adapted = model.adapter(world.to(model.device))
             trajectories = top.trajectories.cpu().numpy()
             jobs = [(int(i), trajectories[j]) for j, i in enumerate(rows)]
             pool_pdms = (
@@ -185,7 +193,11 @@ def world_model_targets(
 
 
 class RewarderObjective(Objective):
-    """L_reward + align_weight x L_align on the prepared candidates, planner and encoders frozen."""
+    """L_reward + align_weight x L_align on the prepared candidates, planner and encoders frozen.
+
+    ``latents``: the history latents the planner reads (at the planner size; its visual tokens are
+    the rewarder's scene input). The L_align targets, at the world-model size, are prepared.
+    """
 
     def __init__(
         self, model: WorldDrive, latents: LatentCache, candidates_dir: str | Path, align_weight: float = 1.0

@@ -3,12 +3,14 @@
 A phase supplies an :class:`Objective`: an ``nn.Module`` holding the parts it trains (frozen parts
 may ride along with ``requires_grad`` off) whose ``forward(batch, generator)`` returns the loss and
 its named parts, plus ``make_batch(indices, step)`` that loads rows of its dataset. :func:`train` then
-runs AdamW (no weight decay on 1-D parameters) with linear warm-up and cosine decay, gradient
-clipping, a tqdm bar, CSV and TensorBoard logs, and a ``state.pt`` checkpoint every
-``checkpoint_every`` steps from which a rerun continues exactly (same batches, same noise).
+runs AdamW (no weight decay on 1-D parameters) with linear warm-up and then cosine decay or a constant
+rate, optional bf16 autocast, gradient clipping, a tqdm bar, CSV and TensorBoard logs, and a
+``state.pt`` checkpoint every ``checkpoint_every`` steps from which a rerun continues exactly (same
+batches, same noise).
 
 Under torchrun the objective is wrapped in ``DistributedDataParallel`` (gradients averaged across
-replicas); each replica draws a disjoint slice of every global batch.
+replicas), or with ``sharding="fsdp"`` sharded by FSDP2 (:mod:`model.training.sharding`); each
+replica draws a disjoint slice of every global batch.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from model.training import sharding as fsdp
 from model.training.distributed import DistributedContext, barrier, mean_across_replicas
+from model.training.schedule import LR_SCHEDULES, SHARDINGS
 
 STATE_FILE = "state.pt"
 METRICS_FILE = "metrics.csv"
@@ -48,6 +52,17 @@ class TrainConfig:
     checkpoint_every: int = 200
     log_every: int = 10
     seed: int = 0
+    lr_schedule: str = "cosine"  # "cosine" or "constant" (both after the linear warm-up)
+    bf16: bool = False  # bf16 autocast around the objective's forward
+    sharding: str = "ddp"  # under torchrun: "ddp" (replicated) or "fsdp" (FSDP2, the DiT sharded)
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.sharding not in SHARDINGS:
+            raise ValueError(f"sharding must be one of {list(SHARDINGS)}, got {self.sharding!r}")
+        if self.steps < 1:
+            raise ValueError(f"steps must be at least 1, got {self.steps}")
 
 
 class Objective(nn.Module):
@@ -103,12 +118,15 @@ def parameter_groups(module: nn.Module, weight_decay: float) -> list[dict[str, A
 
 
 def warmup_cosine(config: TrainConfig):
-    """LR multiplier: linear warm-up to 1, then cosine down to ``min_lr / lr`` at the last step."""
+    """LR multiplier: linear warm-up to 1, then cosine down to ``min_lr / lr`` at the last step
+    (``lr_schedule="cosine"``), or 1 to the end (``"constant"``)."""
     floor = config.min_lr / config.lr
 
     def factor(step: int) -> float:
         if config.warmup_steps and step < config.warmup_steps:
             return (step + 1) / config.warmup_steps
+        if config.lr_schedule == "constant":
+            return 1.0
         span = max(config.steps - config.warmup_steps, 1)
         progress = min(max(step - config.warmup_steps, 0) / span, 1.0)
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
@@ -180,13 +198,23 @@ def train(
     ``run_dir/state.pt`` holds the objective, optimiser, schedule and step; with ``resume`` an
     existing one is continued, otherwise it is overwritten. ``stop_after``: save and return once
     that step is reached (a time-boxed run; rerun to continue). Under DDP the summary carries every
-    replica's parameter checksum (``replica_checksums``; they must be equal) and its own last loss.
+    replica's parameter checksum (``replica_checksums``; they must be equal), its own last loss and
+    the trainable elements it holds (``replica_parameters``: all of them under DDP, a shard under
+    FSDP). Under FSDP the objective stays sharded afterwards: read its weights with
+    :func:`model.training.sharding.gathered_state`.
     """
     run_dir = Path(run_dir)
     if context.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
     barrier(context)
     objective.to(context.device)
+    sharded = context.enabled and config.sharding == "fsdp"
+    model: nn.Module = objective
+    if sharded:
+        fsdp.shard(objective, context)  # before the optimiser: it must hold the shards
+    elif context.enabled:
+        device_ids = [context.device.index] if context.device.type == "cuda" else None
+        model = DistributedDataParallel(objective, device_ids=device_ids)
     optimizer = torch.optim.AdamW(
         parameter_groups(objective, config.weight_decay), lr=config.lr, betas=config.betas
     )
@@ -194,24 +222,24 @@ def train(
     start_step = 0
     state_path = run_dir / STATE_FILE
     if resume and state_path.is_file():
-        state = torch.load(state_path, map_location=context.device, weights_only=False)
+        location = context.device if not sharded else torch.device("cpu")
+        state = torch.load(state_path, map_location=location, weights_only=False)
         if state["config"]["steps"] != config.steps or state["config"]["batch_size"] != config.batch_size:
             raise ValueError(
                 f"{state_path}: was started with steps={state['config']['steps']}, "
                 f"batch_size={state['config']['batch_size']}; rerun with those, or without --resume"
             )
-        objective.load_state_dict(state["objective"])
-        optimizer.load_state_dict(state["optimizer"])
+        if sharded:
+            fsdp.load_full_state(objective, optimizer, state["objective"], state["optimizer"])
+        else:
+            objective.load_state_dict(state["objective"])
+            optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         start_step = int(state["step"])
     elif context.is_main and (run_dir / METRICS_FILE).exists():
         (run_dir / METRICS_FILE).unlink()
     if context.is_main:
         _truncate_csv(run_dir / METRICS_FILE, start_step)
-    model: nn.Module = objective
-    if context.enabled:
-        device_ids = [context.device.index] if context.device.type == "cuda" else None
-        model = DistributedDataParallel(objective, device_ids=device_ids)
     log = MetricsLog(run_dir, context.is_main)
     trainable = [p for p in objective.parameters() if p.requires_grad]
     bar = tqdm(
@@ -230,10 +258,11 @@ def train(
         step_seed = config.seed * 1_000_003 + step * 131 + context.rank
         torch.manual_seed(step_seed)  # dropout & co. draw from the global RNG: seeded per step for resume
         generator = torch.Generator().manual_seed(step_seed)
-        loss, parts = model(batch, generator)
+        with torch.autocast(context.device.type, dtype=torch.bfloat16, enabled=config.bf16):
+            loss, parts = model(batch, generator)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip)
+        grad_norm = fsdp.full_tensor(torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip))
         optimizer.step()
         schedule.step()
         for key, value in {"loss": loss, **parts, "grad_norm": grad_norm}.items():
@@ -250,8 +279,12 @@ def train(
             window = {}
         bar.update(1)
         if done % config.checkpoint_every == 0 or done == last_step:
+            if sharded:  # every replica takes part in gathering the full state
+                states = fsdp.full_state(objective, optimizer)
+            else:
+                states = (objective.state_dict(), optimizer.state_dict())
             if context.is_main:
-                _save_state(state_path, objective, optimizer, schedule, done, config)
+                _save_state(state_path, *states, schedule, done, config)
             barrier(context)
     bar.close()
     log.close()
@@ -261,15 +294,20 @@ def train(
         "resumed_from": start_step,
         "seconds": time.perf_counter() - started,
         "final": last_values,
+        "sharding": config.sharding if context.enabled else "none",
+        "bf16": config.bf16,
         "replica_checksums": replica_checksums(objective, context),
         "replica_last_loss": gather_floats(local_loss, context),
+        "replica_parameters": gather_floats(float(fsdp.local_numel(objective)), context),
     }
 
 
 def parameter_checksum(module: nn.Module) -> float:
-    """A float64 fingerprint of all trainable parameters (sum of weighted sums)."""
+    """A float64 fingerprint of all trainable parameters (sum of weighted sums); sharded parameters
+    are gathered first (every replica must call it)."""
     total = 0.0
-    for index, parameter in enumerate(p for p in module.parameters() if p.requires_grad):
+    for index, shard in enumerate(p for p in module.parameters() if p.requires_grad):
+        parameter = fsdp.full_tensor(shard.detach())
         weights = torch.arange(1, parameter.numel() + 1, dtype=torch.float64, device=parameter.device)
         total += float((parameter.detach().double().flatten() * weights).sum()) * (index + 1)
     return total
@@ -292,11 +330,11 @@ def replica_checksums(module: nn.Module, context: DistributedContext) -> list[fl
 
 
 def _save_state(
-    path: Path, objective: nn.Module, optimizer, schedule, step: int, config: TrainConfig
+    path: Path, objective_state: dict, optimizer_state: dict, schedule, step: int, config: TrainConfig
 ) -> None:
     state = {
-        "objective": objective.state_dict(),
-        "optimizer": optimizer.state_dict(),
+        "objective": objective_state,
+        "optimizer": optimizer_state,
         "schedule": schedule.state_dict(),
         "step": step,
         "config": asdict(config),

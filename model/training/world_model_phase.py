@@ -10,6 +10,11 @@ rather than memorise the log.
 With ``train_adapter=False`` (``worlddrive train world-model --keep-planner``) the adapter stays
 frozen and only the trajectory encoder and the TA-DiT learn: the planner and the rewarder of the
 init checkpoint read the adapter, so they stay valid, and the phase leaves their weights alone.
+
+``activation_checkpointing`` (on for the ``paper`` presets): the DiT blocks' activations are
+recomputed in the backward pass instead of kept (diffusers' ``enable_gradient_checkpointing``), so
+a 30-layer 1920-wide DiT at 256x512 trains in a GPU's memory; :meth:`WorldModelObjective.release`
+switches it off again after training.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ class WorldModelObjective(Objective):
         counterfactual_fraction: float = 0.5,
         seed: int = 0,
         train_adapter: bool = True,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         self.adapter = model.adapter
@@ -49,6 +55,14 @@ class WorldModelObjective(Objective):
         self.counterfactual_fraction = counterfactual_fraction
         self.seed = seed
         self.dataset_size = latents.future_count
+        if activation_checkpointing:
+            self.world_model.transformer.enable_gradient_checkpointing()
+
+    def release(self) -> None:
+        """Back to plain inference after training (activation checkpointing off)."""
+        transformer = self.world_model.transformer
+        if transformer.gradient_checkpointing:
+            transformer.disable_gradient_checkpointing()
 
     def on_train_start(self) -> None:
         if not self.train_adapter:
