@@ -21,6 +21,8 @@ SLOW_MODULES = {
     "tools/test_bench_plan.py": "bench plan against a live server",
     "training/test_curriculum.py": "every training phase for a few steps",
     "training/test_distributed.py": "torchrun with two gloo processes",
+    "training/test_paper_mini.py": "the paper-mini curriculum for a few steps",
+    "training/test_sharded.py": "torchrun with two gloo processes sharding the DiT (FSDP2)",
     "worker/test_model_worker.py": "worker processes running the model",
     "test_reproduce_script.py": "the whole training sequence at smoke scale",
 }
