@@ -32,6 +32,11 @@ from model.presets import LATENT_CHANNELS, NUM_PADDING_FRAMES, TEMPORAL_COMPRESS
 from model.types import NUM_HISTORY_FRAMES
 
 HISTORY_CHUNK_FRAMES = NUM_PADDING_FRAMES  # frames per causal encoder chunk
+# Largest frame (H x W pixels) whose batch-1 fp32 CPU encode runs as a batch of two identical rows
+# (see CogVideoXVAE.encode_history): the cpu preset's 64x128 with room to spare. Above it a second
+# row would double the encoder's activations (GBs at the paper's 512x1024) for a speed-up that was
+# only measured at small sizes.
+DUPLICATE_MAX_PIXELS = 128 * 256
 
 
 def frames_to_tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -138,9 +143,11 @@ class CogVideoXVAE(nn.Module):
         batch, num_frames = frames.shape[:2]
         if num_frames != NUM_HISTORY_FRAMES:
             raise ValueError(f"expected {NUM_HISTORY_FRAMES} history frames, got {num_frames}")
-        if batch == 1 and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
+        small = frames.shape[-2] * frames.shape[-1] <= DUPLICATE_MAX_PIXELS
+        if batch == 1 and small and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
             # oneDNN's fp32 Conv3d takes a slower path at batch 1 than at batch 2 on CPU, so a single
-            # row is encoded as two identical rows and the first is kept. Same values.
+            # small row is encoded as two identical rows and the first is kept. Same values. Only for
+            # small frames (DUPLICATE_MAX_PIXELS): the second row doubles the activation memory.
             return self.encode_history(frames.expand(2, -1, -1, -1, -1), sample, generator)[:1]
         padding_moments, padding_cache = self._padding_state(frames)
         cache = _map_cache(padding_cache, lambda t: t.expand(batch, *t.shape[1:]))

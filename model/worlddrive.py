@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from model import cogvideox
 from model.adapter import VisualAdapter
 from model.checkpoint import matched_state, read_checkpoint, write_checkpoint
 from model.plan_graphs import PlanGraphs
@@ -41,13 +42,12 @@ from model.presets import WorldDriveConfig, get_config
 from model.rewarder import FutureAwareRewarder
 from model.trajectory_encoder import TrajectoryEncoder
 from model.types import EGO_STATUS_DIM, NUM_HISTORY_FRAMES, NUM_POSES, InvalidInputError
-from model.vae import CogVideoXVAE, build_cogvideox_vae, load_pretrained_vae
+from model.vae import CogVideoXVAE, build_cogvideox_vae
 from model.vocabulary import TrajectoryVocabulary
 from model.world_model import (
     TrajectoryAwareDiT,
     add_trajectory_embedding,
     load_pretrained_scheduler_config,
-    load_pretrained_transformer,
 )
 
 MAX_TOP_K = 16
@@ -56,11 +56,13 @@ MAX_TOP_K = 16
 def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
     """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the ``cpu`` preset
     runs in fp32, so training and ``worlddrive eval`` give the same numbers on every CPU (bf16 results
-    depend on the kernels a CPU picks); the paper widths favour bf16 (AMX). The service may still plan
-    in bf16 where :func:`fast_bf16` says it pays."""
+    depend on the kernels a CPU picks); the other presets run in bf16 only where :func:`fast_bf16`
+    holds (AMX or AVX512-BF16), since elsewhere bf16 is emulated and slower than fp32. The service
+    may still plan in bf16 where :func:`fast_bf16` says it pays."""
     if device.type == "cuda":
         return True, True
-    return (preset != "cpu", preset != "cpu")
+    bf16 = preset != "cpu" and fast_bf16(device)
+    return bf16, bf16
 
 
 def fast_bf16(device: torch.device) -> bool:
@@ -169,23 +171,26 @@ class WorldDrive(nn.Module):
         """A freshly initialised model of a preset (seeded; the global RNG is left untouched).
 
         ``cogvideox_path``: a local CogVideoX-2B directory in diffusers layout (vae/, transformer/,
-        scheduler/) whose weights replace the random VAE and DiT (``paper`` preset only); a
-        missing directory raises FileNotFoundError; nothing is ever downloaded. ``device="meta"``
-        builds shapes only. Precision defaults: see :func:`default_precision`.
+        scheduler/) whose weights replace the random VAE and DiT (``paper`` preset; any non-``cpu``
+        preset whose shapes the directory's configs match); a missing directory raises
+        FileNotFoundError; nothing is ever downloaded. The VAE and DiT are built on the meta device
+        and loaded in place (:mod:`model.cogvideox`), so the peak memory is about one fp32 copy of
+        the model. ``device="meta"`` builds shapes only. Precision defaults: see
+        :func:`default_precision`.
         """
         config = get_config(preset)
         device = torch.device(device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             if cogvideox_path is not None:
-                if preset != "paper":
+                if preset == "cpu":
                     raise ValueError(
                         "cogvideox_path holds CogVideoX-2B weights: only the 'paper' preset fits them"
                     )
                 scheduler = load_pretrained_scheduler_config(cogvideox_path)
                 config = WorldDriveConfig.from_dict({**config.to_dict(), "scheduler": scheduler})
-                vae = CogVideoXVAE(load_pretrained_vae(cogvideox_path))
-                world_model = TrajectoryAwareDiT(config, load_pretrained_transformer(cogvideox_path, config))
+                vae = CogVideoXVAE(cogvideox.load_vae(cogvideox_path, config))
+                world_model = TrajectoryAwareDiT(config, cogvideox.load_transformer(cogvideox_path, config))
                 model = cls(config, vocabulary, vae=vae, world_model=world_model)
             elif device.type == "meta":
                 with torch.device("meta"):
