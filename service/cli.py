@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -17,16 +18,25 @@ def register(cli: CommandLine) -> None:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--log-level", default="info")
+    serve.add_argument(
+        "--device",
+        help="torch device of the model: cpu, cuda or cuda:N (WORLDDRIVE_DEVICE; the embedded "
+        "simulation worker uses it too)",
+    )
 
 
 def _serve(args: argparse.Namespace) -> int:
     # Passive OpenMP waiting: idle torch threads sleep instead of spinning, so the event loop and the
     # decode threads get the cores between batches. Read by OpenMP when torch is imported (below).
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if args.device is not None:  # through the environment: the embedded worker inherits it
+        os.environ["WORLDDRIVE_DEVICE"] = args.device
     import uvicorn
+    from pydantic import ValidationError
 
     from service.app import create_app
     from service.request_ids import RequestIdFilter
+    from worlddrive.loading import DeviceUnavailable, resolve_device
     from worlddrive.settings import Settings
 
     logging.basicConfig(
@@ -35,7 +45,15 @@ def _serve(args: argparse.Namespace) -> int:
     )
     for handler in logging.getLogger().handlers:
         handler.addFilter(RequestIdFilter())
-    settings = Settings()
+    try:
+        settings = Settings()
+        resolve_device(settings.device)  # before anything starts: a clear error, not a CPU fall-back
+    except ValidationError as error:
+        print(f"worlddrive serve: invalid settings: {error}", file=sys.stderr)
+        return 2
+    except DeviceUnavailable as error:
+        print(f"worlddrive serve: {error}", file=sys.stderr)
+        return 2
     app = create_app(settings)
     config = uvicorn.Config(
         app,

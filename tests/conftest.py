@@ -18,6 +18,7 @@ SLOW_MODULES = {
     "web/test_readme.py": "the README's examples against a live server",
     "service/test_openapi_fuzz.py": "schemathesis against live servers",
     "service/test_simulate_worker.py": "embedded worker processes on SQLite and Redis",
+    "service/test_device_cli.py": "serve and worker processes started with a device they lack",
     "tools/test_bench_plan.py": "bench plan against a live server",
     "training/test_curriculum.py": "every training phase for a few steps",
     "training/test_distributed.py": "torchrun with two gloo processes",

@@ -11,6 +11,7 @@ import argparse
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -61,7 +62,7 @@ def _model_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", help="preset of a random-init model when no checkpoint (WORLDDRIVE_PRESET)"
     )
     parser.add_argument("--seed", type=int, help="seed of that random-init model (WORLDDRIVE_SEED)")
-    parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument("--device", help="torch device: cpu, cuda or cuda:N (WORLDDRIVE_DEVICE)")
     parser.add_argument(
         "--decode-runtime",
         choices=("auto", "torch", "onnxruntime", "openvino"),
@@ -89,25 +90,36 @@ def _settings_with(args: argparse.Namespace) -> Settings:
         "simulation_drain_timeout_s": args.drain_timeout_s,
         "simulation_decode_runtime": args.decode_runtime,
         "export_dir": args.export_dir,
+        "device": args.device,
     }
     return Settings(**{name: value for name, value in overrides.items() if value is not None})
 
 
 def _worker(args: argparse.Namespace) -> int:
     import torch
+    from pydantic import ValidationError
 
     from worker.loop import SimulationWorker, WorkerOptions
     from worker.queue import open_queue_from_settings
     from worker.runner import ModelRunner
-    from worlddrive.loading import resolve_export_root
+    from worlddrive.loading import DeviceUnavailable, resolve_device, resolve_export_root
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = _settings_with(args)
+    try:
+        settings = _settings_with(args)
+        device = resolve_device(settings.device)  # CUDA asked for where there is none: stop here
+    except ValidationError as error:
+        print(f"worlddrive worker: invalid settings: {error}", file=sys.stderr)
+        return 2
+    except DeviceUnavailable as error:
+        print(f"worlddrive worker: {error}", file=sys.stderr)
+        return 2
     torch.set_num_threads(settings.simulation_worker_threads)
     queue = open_queue_from_settings(settings)
     checkpoint = settings.resolved_checkpoint()
-    runner = ModelRunner.load(checkpoint, settings.preset, settings.seed, args.device)
-    decode_runtime = settings.simulation_decode_runtime
+    runner = ModelRunner.load(checkpoint, settings.preset, settings.seed, device)
+    # The exported decoders run on the CPU only: a GPU worker decodes with PyTorch.
+    decode_runtime = settings.simulation_decode_runtime if device.type == "cpu" else "torch"
     root = None if decode_runtime == "torch" else resolve_export_root(settings, runner.model, checkpoint)
     runner.choose_decode_runtime(decode_runtime, root)
     worker = SimulationWorker(

@@ -40,7 +40,7 @@ class ModelRunner:
 
     @classmethod
     def load(
-        cls, checkpoint: str | Path | None, preset: str, seed: int = 0, device: str = "cpu"
+        cls, checkpoint: str | Path | None, preset: str, seed: int = 0, device: str | torch.device = "cpu"
     ) -> ModelRunner:
         """A runner around :func:`worlddrive.loading.load_model`, the loader the service uses too."""
         return cls(load_model(checkpoint, preset, seed, device))

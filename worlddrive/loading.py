@@ -20,6 +20,31 @@ from worlddrive.settings import Settings
 log = logging.getLogger(__name__)
 
 
+class DeviceUnavailable(RuntimeError):
+    """``WORLDDRIVE_DEVICE`` names a device this process cannot use (a start-up error)."""
+
+
+def resolve_device(setting: str) -> torch.device:
+    """The torch device of a ``WORLDDRIVE_DEVICE`` value (validated by :class:`Settings`), checked
+    against what torch sees here: CUDA asked for where there is none, or a GPU index past the
+    last, raises :class:`DeviceUnavailable` naming the setting; never a silent CPU fall-back."""
+    device = torch.device(setting)
+    if device.type != "cuda":
+        return device
+    if not torch.cuda.is_available():
+        raise DeviceUnavailable(
+            f"WORLDDRIVE_DEVICE={setting} (or --device {setting}): CUDA is not available to this process "
+            f"(torch {torch.__version__}: torch.cuda.is_available() is false). Use WORLDDRIVE_DEVICE=cpu, "
+            "or run a CUDA build of torch on a machine with a GPU (the Dockerfile.cuda image)"
+        )
+    count = torch.cuda.device_count()
+    if device.index is not None and device.index >= count:
+        raise DeviceUnavailable(
+            f"WORLDDRIVE_DEVICE={setting}: torch sees {count} CUDA device(s), cuda:0 .. cuda:{count - 1}"
+        )
+    return device if device.index is not None else torch.device("cuda", torch.cuda.current_device())
+
+
 def load_model(
     checkpoint: str | Path | None, preset: str, seed: int = 0, device: str | torch.device = "cpu"
 ) -> WorldDrive:

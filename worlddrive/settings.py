@@ -10,6 +10,7 @@ This module imports no torch: ``worlddrive --help`` and the table generator stay
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -18,6 +19,13 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 # The checkpoint `make run` serves when WORLDDRIVE_CHECKPOINT is unset (shipped by the training issue).
 DEFAULT_CHECKPOINT = Path("checkpoints/worlddrive-cpu")
+DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
+EXPORTED_RUNTIMES = ("onnxruntime", "openvino")  # CPU-only here: built without a CUDA provider
+
+
+def is_cuda(device: str) -> bool:
+    """Whether a device setting names a CUDA device (``cuda`` or ``cuda:N``)."""
+    return device.startswith("cuda")
 
 
 class Settings(BaseSettings):
@@ -34,6 +42,20 @@ class Settings(BaseSettings):
         "else a random-init model of `preset` (logged as a warning)",
     )
     preset: str = Field(default="cpu", description="preset used when no checkpoint is found")
+    device: str = Field(
+        default="cpu",
+        description="torch device of the model, for /plan and the simulation worker alike: cpu, cuda or "
+        "cuda:N (`--device` on `worlddrive serve` and `worlddrive worker`); on CUDA /plan runs in bf16 "
+        "(autocast_bf16=auto) on eager PyTorch (plan_runtime auto picks torch: the ONNX Runtime and "
+        "OpenVINO exports run on CPU only). Naming CUDA where torch sees no CUDA device is a start-up "
+        "error, never a silent fall-back to the CPU",
+    )
+    plan_compile: bool = Field(
+        default=False,
+        description="on CUDA, torch.compile the /plan VAE encoder and decoders (mode reduce-overhead, "
+        "i.e. CUDA graphs) before the warm-up; off by default until measured to pay on the GPU in use "
+        "(the warm-up then compiles every batch size, which takes minutes); CPU: not available",
+    )
     seed: int = Field(default=0, description="seed of the random-init fallback model")
     torch_threads: int = Field(
         default=1,
@@ -245,6 +267,14 @@ class Settings(BaseSettings):
         default=10.0, gt=0, le=60, description="how long one delivery waits for the receiver's answer"
     )
 
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, value: str) -> str:
+        value = value.strip().lower()
+        if not DEVICE_PATTERN.fullmatch(value):
+            raise ValueError(f"WORLDDRIVE_DEVICE must be cpu, cuda or cuda:N (N a GPU index), got {value!r}")
+        return value
+
     @field_validator("api_keys", "webhook_hosts", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
@@ -270,6 +300,15 @@ class Settings(BaseSettings):
             raise ValueError(
                 "WORLDDRIVE_PLAN_RUNTIME=torchscript contradicts WORLDDRIVE_PLAN_TORCHSCRIPT=false"
             )
+        if is_cuda(self.device):
+            for name in ("plan_runtime", "simulation_decode_runtime"):
+                if getattr(self, name) in EXPORTED_RUNTIMES:
+                    raise ValueError(
+                        f"WORLDDRIVE_{name.upper()}={getattr(self, name)} runs on the CPU only; with "
+                        f"WORLDDRIVE_DEVICE={self.device} use auto or torch"
+                    )
+        elif self.plan_compile:
+            raise ValueError("WORLDDRIVE_PLAN_COMPILE=true needs WORLDDRIVE_DEVICE=cuda (or cuda:N)")
         return self
 
     def resolved_checkpoint(self) -> Path | None:

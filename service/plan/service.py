@@ -31,7 +31,7 @@ from service.plan.cost import BatchCostModel, RecentTimes
 from service.plan.metrics import PlanMetrics
 from service.request_ids import current_request_id
 from service.schemas.plan import MAX_K, PlanResponse
-from worlddrive.loading import load_model, resolve_export_root
+from worlddrive.loading import load_model, resolve_device, resolve_export_root
 from worlddrive.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,8 @@ class PlanService:
             model, checkpoint = self._preloaded_model, settings.checkpoint
         else:
             checkpoint = settings.resolved_checkpoint()
-            model = load_model(checkpoint, settings.preset, settings.seed)
+            device = resolve_device(settings.device)
+            model = load_model(checkpoint, settings.preset, settings.seed, device=device)
         bf16 = settings.autocast_bf16
         model.set_autocast(fast_bf16(model.device) if bf16 == "auto" else bf16)
         api = PlanAPI(model, checkpoint, settings.max_image_pixels, settings.parallel_decode)
@@ -95,6 +96,9 @@ class PlanService:
         self.api = api
         # Before the calibration: the learnt batch times are the chosen runtime's.
         self.runtime_choice = self._choose_runtime(model, checkpoint, max_batch)
+        if settings.plan_compile and model.device.type == "cuda":
+            log.info("torch.compile of the plan path (WORLDDRIVE_PLAN_COMPILE): the warm-up compiles")
+            model.compile_plan()
         self.batcher = MicroBatcher(
             api.run_batch,
             max_batch_size=max_batch,
@@ -115,8 +119,11 @@ class PlanService:
         """Build, check and time the candidates of ``WORLDDRIVE_PLAN_RUNTIME`` on this machine and attach
         the choice (:func:`model.export.runtimes.choose_runtime`; torch when every candidate fails)."""
         settings = self.settings
-        torchscript = settings.plan_torchscript and model.device.type == "cpu"
+        on_cpu = model.device.type == "cpu"
+        torchscript = settings.plan_torchscript and on_cpu
         candidates = runtimes.candidates_for(settings.plan_runtime, torchscript=torchscript)
+        if not on_cpu:  # the exports run on the CPU only (no CUDA provider): eager PyTorch on a GPU
+            candidates = [name for name in candidates if name not in runtimes.EXPORTED]
         if any(name in runtimes.EXPORTED for name in candidates):
             self.export_root = resolve_export_root(settings, model, checkpoint)
         log.info(

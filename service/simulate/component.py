@@ -288,6 +288,7 @@ class SimulationJobs:
             "--preset", settings.preset,
             "--seed", str(settings.seed),
             "--decode-runtime", settings.simulation_decode_runtime,
+            "--device", settings.device,
             "--exit-with-parent",
         ]  # fmt: skip
         if settings.export_dir is not None:
