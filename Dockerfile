@@ -6,6 +6,11 @@
 #   docker run --rm -p 8000:8000 worlddrive:cpu
 #   docker run --rm --gpus all -p 8000:8000 worlddrive:cuda
 #
+# The variant sets WORLDDRIVE_DEVICE (cpu or cuda): the CUDA image plans and simulates on the GPU and
+# stops at start-up, naming WORLDDRIVE_DEVICE, when the container sees none (run it with --gpus, or
+# set WORLDDRIVE_DEVICE=cpu). The CUDA wheels bundle the CUDA runtime; the host needs the NVIDIA
+# driver and container toolkit.
+#
 # The shipped checkpoint (checkpoints/, e.g. checkpoints/worlddrive-cpu) is copied in when the build
 # context has one; without it the service serves a random-init model and says so in its log.
 # The same image runs the simulation workers: `docker run ... --entrypoint worlddrive worlddrive:cpu worker`.
@@ -60,7 +65,8 @@ COPY --from=checkpoint --chown=worlddrive:worlddrive /stage/checkpoints ./checkp
 RUN mkdir -p /app/data && chown worlddrive:worlddrive /app/data
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
-    WORLDDRIVE_DATA_DIR=/app/data
+    WORLDDRIVE_DATA_DIR=/app/data \
+    WORLDDRIVE_DEVICE=${VARIANT}
 USER worlddrive
 EXPOSE 8000
 VOLUME ["/app/data"]

@@ -3,8 +3,10 @@
 #   docker compose up --build            # http://localhost:8000/ (the page), /docs (the API)
 #   docker compose up --scale worker=4   # more workers
 #
-# On GPU machines build with VARIANT=cuda (WORLDDRIVE_VARIANT=cuda docker compose up --build) and give
-# the workers a GPU (uncomment `deploy.resources` below); the API replicas can stay on CPUs or GPUs.
+# On a GPU machine (NVIDIA driver and container toolkit), the `gpu` profile adds an API on port 8001
+# and a worker built with VARIANT=cuda, each with one GPU reserved (WORLDDRIVE_DEVICE=cuda):
+#
+#   docker compose --profile gpu up --build api-gpu worker-gpu redis
 name: worlddrive
 
 x-image: &image
@@ -48,9 +50,46 @@ services:
     stop_grace_period: 40s  # SIGTERM: finish the batch if it fits the drain timeout, else release it
     deploy:
       replicas: 2
-      # resources:
-      #   reservations:
-      #     devices: [{driver: nvidia, count: 1, capabilities: [gpu]}]
+
+  # --- the CUDA variant (profile gpu): /plan in bf16 on the GPU, and a GPU simulation worker ---
+  api-gpu:
+    image: worlddrive:cuda
+    build: &cuda-build
+      context: .
+      args:
+        VARIANT: cuda
+    profiles: ["gpu"]
+    ports: ["8001:8000"]
+    environment:
+      WORLDDRIVE_DEVICE: cuda
+      WORLDDRIVE_QUEUE_URL: redis://redis:6379/0
+      WORLDDRIVE_SIMULATION_WORKER: "off"
+      WORLDDRIVE_PLAN_WORKERS: "1"  # one GPU: one inference thread feeds it
+    depends_on:
+      redis: {condition: service_healthy}
+    stop_grace_period: 30s
+    deploy:
+      resources:
+        reservations:
+          devices: [{driver: nvidia, count: 1, capabilities: [gpu]}]
+
+  worker-gpu:
+    image: worlddrive:cuda
+    build: *cuda-build
+    profiles: ["gpu"]
+    entrypoint: ["worlddrive", "worker"]
+    command: ["--queue-url", "redis://redis:6379/0", "--device", "cuda"]
+    environment:
+      WORLDDRIVE_SIMULATION_MAX_BATCH: "8"
+    healthcheck:
+      disable: true
+    depends_on:
+      redis: {condition: service_healthy}
+    stop_grace_period: 40s
+    deploy:
+      resources:
+        reservations:
+          devices: [{driver: nvidia, count: 1, capabilities: [gpu]}]
 
 volumes:
   redis-data:
