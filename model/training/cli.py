@@ -110,6 +110,12 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
         "--split", default=None, help="training split (default: train, or navtrain for --data navsim:ROOT)"
     )
     parser.add_argument("--preset", choices=PRESET_NAMES, default="cpu")
+    parser.add_argument(
+        "--cogvideox",
+        default=None,
+        help="a local CogVideoX-2B directory (diffusers layout): a fresh paper model's VAE and DiT "
+        "(without --init; nothing is downloaded)",
+    )
     parser.add_argument("--cache-dir", default="runs/cache", help="frame/latent caches (default runs/cache)")
     parser.add_argument(
         "--anchors-cache-dir", default="var/cache", help="benchmark anchors (shared with eval)"

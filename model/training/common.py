@@ -21,17 +21,24 @@ def freeze(module: nn.Module) -> nn.Module:
 
 
 def load_model(
-    init: str | Path | None, preset: str, seed: int, anchors: np.ndarray | None = None
+    init: str | Path | None,
+    preset: str,
+    seed: int,
+    anchors: np.ndarray | None = None,
+    cogvideox_path: str | Path | None = None,
 ) -> WorldDrive:
-    """The phase's starting model: a checkpoint directory, or a fresh preset (seeded).
+    """The phase's starting model: a checkpoint directory, or a fresh preset (seeded; its VAE and
+    DiT from a local CogVideoX-2B directory when ``cogvideox_path`` is given).
 
     A fresh model gets ``anchors`` as its vocabulary when given (the benchmark's k-means anchors).
-    Training runs in fp32: bf16 autocast is switched off (it is a serving knob).
+    The model's own autocast is switched off (it is a serving knob; the trainer autocasts).
     """
     if init is not None:
+        if cogvideox_path is not None:
+            raise ValueError("cogvideox_path initialises a fresh model: give it or init, not both")
         model = WorldDrive.from_pretrained(init, preset=preset)
     else:
-        model = WorldDrive.from_preset(preset, seed=seed)
+        model = WorldDrive.from_preset(preset, seed=seed, cogvideox_path=cogvideox_path)
         if anchors is not None:
             model.set_vocabulary(TrajectoryVocabulary(anchors, source=BENCHMARK_VOCABULARY_SOURCE))
     model.set_autocast(vae=False, networks=False)

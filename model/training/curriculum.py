@@ -55,6 +55,7 @@ class PhaseOptions:
     out: str
     run_dir: str
     init: str | None = None
+    cogvideox: str | None = None  # a fresh model's VAE and DiT from this CogVideoX-2B directory
     preset: str = "cpu"
     cache_dir: str = "runs/cache"
     train_samples: int = 6000
@@ -285,8 +286,9 @@ def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
 def _load_with_latents(options: PhaseOptions, context: DistributedContext) -> tuple[WorldDrive, PhaseInputs]:
     """The ``init`` model (checked against the benchmark vocabulary) and the phase's caches."""
     anchors = benchmark_anchors(options)
-    model = load_model(options.init, options.preset, options.seed, anchors)
+    model = load_model(options.init, options.preset, options.seed, anchors, options.cogvideox)
     check_vocabulary(model, anchors)
+    model.to(context.device)  # the latents and the rewarder's targets are computed on the device
     frames = _frames(options, context, anchors)
     latents = _latents(options, context, model, frames)
     planner_latents = latents
@@ -435,6 +437,7 @@ def run_curriculum(base: PhaseOptions, plan: CurriculumPlan, out: str, run_root:
             options = replace(
                 base.with_schedule(schedule),
                 init=init,
+                cogvideox=base.cogvideox if init is None else None,
                 out=phase_out,
                 run_dir=str(Path(run_root) / phase),
             )

@@ -36,6 +36,12 @@ def test_the_curriculum_and_the_cli_share_one_table():
         everything = curriculum_plan(parser.parse_args(["train", "all", "--preset", preset]))
         assert everything == CurriculumPlan.for_preset(preset)
     assert CurriculumPlan.for_preset("cpu") == CurriculumPlan()  # the cpu plan is the default one
+    flags = ["--preset", "paper", "--cogvideox", "weights", "--steps", "7", "--bf16", "on"]
+    flags += ["--sharding", "ddp"]
+    args = parser.parse_args(["train", "world-model", "--out", "o", "--run-dir", "r", *flags])
+    options = phase_options(args, "world-model")
+    assert (options.cogvideox, options.steps, options.epochs) == ("weights", 7, None)
+    assert (options.bf16, options.sharding, options.activation_checkpointing) == (True, "ddp", None)
 
 
 def test_the_cpu_schedule_is_the_shipped_one():
