@@ -4,7 +4,11 @@ The modules are built on the meta device (shapes only, no allocation, no random 
 are read tensor by tensor from the directory's safetensors files (converted to fp32 one at a time)
 and put in place with ``load_state_dict(..., assign=True)``, so the peak is about the fp32 model
 plus one tensor, where building randomly initialised modules and copying loaded weights into them
-held two or three copies. The transformer's weights are fitted to the TA-DiT's shapes by
+held two or three copies. The files are read with plain reads at the offsets their safetensors
+header gives, not memory-mapped: a mapping would keep every page of the (fp16) file resident in
+the process until it closes, 0.4x the fp32 model on top for CogVideoX-2B.
+
+The transformer's weights are fitted to the TA-DiT's shapes by
 :func:`model.world_model.adapt_cogvideox_state_dict` (the authors' ``ta_dwm/utils/running.py``);
 a checkpoint whose layer count or widths differ from the preset's is an error naming the field,
 since that fitting would otherwise pad or truncate silently. Nothing is ever downloaded.
@@ -13,18 +17,56 @@ since that fitting would otherwise pad or truncate silently. Nothing is ever dow
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import torch
 from diffusers import AutoencoderKLCogVideoX, CogVideoXTransformer3DModel
 from diffusers.models.embeddings import CogVideoXPatchEmbed
-from safetensors import safe_open
 from torch import nn
 
 from model.presets import WorldDriveConfig
 from model.world_model import adapt_cogvideox_state_dict, build_transformer
 
 WEIGHTS_NAME = "diffusion_pytorch_model.safetensors"
+# safetensors dtype names (https://github.com/huggingface/safetensors, format description).
+DTYPES = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "F16": torch.float16,
+    "BF16": torch.bfloat16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
+
+
+def read_safetensors(file: str | Path) -> dict[str, torch.Tensor]:
+    """Every tensor of one safetensors file, floating ones as fp32, read one at a time (no mmap).
+
+    The format: an 8-byte little-endian header length, a JSON header naming each tensor's dtype,
+    shape and byte range within the data that follows."""
+    weights: dict[str, torch.Tensor] = {}
+    with open(file, "rb") as handle:
+        (length,) = struct.unpack("<Q", handle.read(8))
+        header = json.loads(handle.read(length))
+        start = 8 + length
+        for name, entry in header.items():
+            if name == "__metadata__":
+                continue
+            if entry["dtype"] not in DTYPES:
+                raise ValueError(f"{file}: tensor {name} has dtype {entry['dtype']}, not one torch reads")
+            begin, end = entry["data_offsets"]
+            raw = torch.empty(end - begin, dtype=torch.uint8)
+            handle.seek(start + begin)
+            if handle.readinto(raw.numpy().data) != end - begin:
+                raise ValueError(f"{file}: tensor {name} is truncated")
+            tensor = raw.view(DTYPES[entry["dtype"]]).reshape(entry["shape"])
+            weights[name] = tensor.float() if tensor.is_floating_point() else tensor
+    return weights
 
 
 def _require(folder: Path, what: str) -> None:
@@ -50,10 +92,7 @@ def read_weights(folder: str | Path) -> dict[str, torch.Tensor]:
         )
     weights: dict[str, torch.Tensor] = {}
     for file in files:
-        with safe_open(str(file), framework="pt", device="cpu") as handle:
-            for name in handle.keys():  # noqa: SIM118 (safe_open is not a mapping)
-                tensor = handle.get_tensor(name)
-                weights[name] = tensor.float() if tensor.is_floating_point() else tensor
+        weights.update(read_safetensors(file))
     return weights
 
 
@@ -113,4 +152,4 @@ def load_transformer(path: str | Path, config: WorldDriveConfig) -> CogVideoXTra
     return transformer.eval()
 
 
-__all__ = ["load_transformer", "load_vae", "read_weights"]
+__all__ = ["load_transformer", "load_vae", "read_safetensors", "read_weights"]

@@ -61,6 +61,23 @@ def test_meta_loading_gives_the_plain_loaders_tensors_in_fp32(cogvideox_dir):
         torch.testing.assert_close(vae[name], value.float(), rtol=0, atol=0, msg=name)
 
 
+def test_the_safetensors_reader_reads_what_safetensors_writes(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    tensors = {
+        "half": torch.randn(3, 5).half(),
+        "brain": torch.randn(2, 2, 2).bfloat16(),
+        "index": torch.arange(7),
+        "flag": torch.tensor([True, False]),
+        "scalar": torch.tensor(2.5),
+    }
+    save_file(tensors, tmp_path / "x.safetensors", metadata={"format": "pt"})
+    read = cogvideox.read_safetensors(tmp_path / "x.safetensors")
+    for name, value in load_file(tmp_path / "x.safetensors").items():
+        expected = value.float() if value.is_floating_point() else value
+        assert read[name].dtype == expected.dtype and torch.equal(read[name], expected), name
+
+
 def test_from_preset_loads_the_directory_and_plans(cogvideox_dir):
     model = WorldDrive.from_preset("paper-mini", cogvideox_path=cogvideox_dir)
     weight = model.world_model.transformer.transformer_blocks[0].attn1.to_q.weight
