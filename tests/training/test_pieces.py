@@ -53,7 +53,10 @@ def test_cli_registers_the_train_commands(capsys):
     args = parser.parse_args(
         ["train", "planner", "--out", "o", "--run-dir", "r", "--representation", "scratch"]
     )
-    assert args.representation == "scratch" and args.steps > 0
+    from model.training.cli import phase_options
+
+    assert args.representation == "scratch" and args.steps is None  # the preset's schedule
+    assert phase_options(args, "planner").steps > 0
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "vae", "--out", "o", "--run-dir", "r", "--crop", "bad"])
     assert "HxW" in capsys.readouterr().err
