@@ -1,5 +1,6 @@
 """The DiT's sharded data parallel (FSDP2) under torchrun with two gloo processes: the world-model
-phase of ``paper-mini`` trains, each replica holds half the parameters, and a stopped run resumes."""
+phase of ``paper-mini`` trains (bf16 autocast, activation checkpointing), each replica holds part of
+the parameters, and a stopped run resumes."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ def _world_model_run(paper_mini, out, run_dir, *extra: str) -> dict:
         "--cache-dir", options.cache_dir, "--anchors-cache-dir", options.anchors_cache_dir,
         "--train-samples", str(options.train_samples), "--workers", "1",
         "--steps", "2", "--batch-size", "2", "--log-every", "1", "--device", "cpu", "--no-progress",
+        "--bf16", "on",
         *extra,
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -34,7 +36,7 @@ def _world_model_run(paper_mini, out, run_dir, *extra: str) -> dict:
 
 def test_two_gloo_replicas_shard_the_dit_train_it_and_resume(paper_mini, tmp_path):
     summary = _world_model_run(paper_mini, tmp_path / "straight", tmp_path / "run_straight")
-    assert summary["sharding"] == "fsdp" and summary["activation_checkpointing"] is True
+    assert summary["sharding"] == "fsdp" and summary["activation_checkpointing"] is True and summary["bf16"]
     losses, held = summary["replica_last_loss"], summary["replica_parameters"]
     assert len(losses) == 2 and all(torch.isfinite(torch.tensor(losses)))
     assert losses[0] != losses[1]  # each replica trained on its own rows
