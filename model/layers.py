@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from diffusers.models.embeddings import get_2d_sincos_pos_embed, get_3d_sincos_pos_embed
 from torch import nn
 
 from model.presets import DecoderConfig
@@ -28,16 +29,38 @@ class Mlp(nn.Sequential):
 
 
 class ConvMlp(nn.Sequential):
-    """1x1 conv -> GELU -> BatchNorm2d -> dropout -> 1x1 conv (timm ``Mlp(use_conv=True)``)."""
+    """1x1 conv -> GELU -> BatchNorm2d -> dropout -> 1x1 conv (timm ``Mlp(use_conv=True)``'s layers).
 
-    def __init__(self, in_channels: int, hidden: int, out_channels: int, dropout: float = 0.0) -> None:
-        super().__init__(
-            nn.Conv2d(in_channels, hidden, 1),
-            nn.GELU(),
-            nn.BatchNorm2d(hidden),
-            nn.Dropout(dropout),
-            nn.Conv2d(hidden, out_channels, 1),
-        )
+    ``timm_dropout``: timm's own order, 1x1 conv -> GELU -> dropout -> BatchNorm2d -> 1x1 conv ->
+    dropout (its ``drop1`` / ``drop2``; the authors' planner ``visual_projector``). Eval outputs are the
+    same either way; the module indices of the BatchNorm differ (2, or 3 with ``timm_dropout``).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        hidden: int,
+        out_channels: int,
+        dropout: float = 0.0,
+        timm_dropout: bool = False,
+    ) -> None:
+        if timm_dropout:
+            super().__init__(
+                nn.Conv2d(in_channels, hidden, 1),
+                nn.GELU(),
+                nn.Dropout(dropout),
+                nn.BatchNorm2d(hidden),
+                nn.Conv2d(hidden, out_channels, 1),
+                nn.Dropout(dropout),
+            )
+        else:
+            super().__init__(
+                nn.Conv2d(in_channels, hidden, 1),
+                nn.GELU(),
+                nn.BatchNorm2d(hidden),
+                nn.Dropout(dropout),
+                nn.Conv2d(hidden, out_channels, 1),
+            )
 
 
 def head(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -59,6 +82,22 @@ def sincos_2d(dim: int, height: int, width: int) -> torch.Tensor:
         angles = grid[:, None] * omega[None]
         parts += [torch.sin(angles), torch.cos(angles)]
     return torch.cat(parts, dim=1).float()
+
+
+def planner_positions_authors(dim: int, height: int, width: int) -> torch.Tensor:
+    """(height * width, dim) positions of the planner's visual tokens as the authors build them:
+    diffusers ``get_3d_sincos_pos_embed`` over a (width, height) grid of one frame
+    (``TrajWorldPlanner._get_positional_embeddings`` in
+    ``navsim/agents/worlddrive/worlddrive_planner.py``)."""
+    return get_3d_sincos_pos_embed(dim, (width, height), 1, output_type="pt")[0].float()
+
+
+def query_positions_authors(dim: int, height: int, width: int) -> torch.Tensor:
+    """(height * width, dim) positions of the rewarder's future-scene queries as the authors build them:
+    diffusers ``get_2d_sincos_pos_embed(dim, (width, height))``, whose grid is rescaled to its base size
+    16 per axis (``TrajWorldRefiner._get_positional_embeddings`` in
+    ``navsim/agents/worlddrive/worlddrive_refiner.py``)."""
+    return get_2d_sincos_pos_embed(dim, (width, height), output_type="pt").float()
 
 
 class Attention(nn.Module):

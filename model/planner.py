@@ -20,7 +20,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.layers import ConvMlp, Mlp, TransformerDecoder, head, init_normal, sincos_2d
+from model.layers import (
+    ConvMlp,
+    Mlp,
+    TransformerDecoder,
+    head,
+    init_normal,
+    planner_positions_authors,
+    sincos_2d,
+)
 from model.presets import LATENT_CHANNELS, PATCH_SIZE, WorldDriveConfig
 from model.trajectory_encoder import POSE_FEATURES, TrajectoryEncoder
 from model.types import EGO_STATUS_DIM, NUM_POSES, SIM_KEYS
@@ -82,9 +90,16 @@ class MultiModalPlanner(nn.Module):
         latent_h, latent_w = config.planner_latent_size
         # 1. Visual tokens: frozen copy of the DiT patch conv, then a trainable projector.
         self.wm_proj = nn.Conv2d(2 * LATENT_CHANNELS, width, kernel_size=PATCH_SIZE, stride=PATCH_SIZE)
-        self.visual_projector = ConvMlp(width, width // 2, d, dropout=config.planner_decoder.dropout)
+        self.visual_projector = ConvMlp(
+            width,
+            width // 2,
+            d,
+            dropout=config.planner_decoder.dropout,
+            timm_dropout=config.projector_dropout_timm,
+        )
+        positions = planner_positions_authors if config.authors_positions else sincos_2d
         self.register_buffer(
-            "visual_positions", sincos_2d(d, latent_h // PATCH_SIZE, latent_w // PATCH_SIZE), persistent=False
+            "visual_positions", positions(d, latent_h // PATCH_SIZE, latent_w // PATCH_SIZE), persistent=False
         )
         # 2. Ego token.
         self.ego_status_encoder = nn.Linear(EGO_STATUS_DIM, d)
@@ -96,9 +111,9 @@ class MultiModalPlanner(nn.Module):
         # 4. Decoder.
         self.decoder = TransformerDecoder(d, config.planner_decoder)
         # 5. Heads.
-        self.offset_head = head(d, 128, POSE_FEATURES)
-        self.imitation_head = head(d, 64, 1)
-        self.sim_heads = nn.ModuleList(head(d, 128, 1) for _ in SIM_KEYS)
+        self.offset_head = head(d, config.offset_head_hidden, POSE_FEATURES)
+        self.imitation_head = head(d, config.imitation_head_hidden, 1)
+        self.sim_heads = nn.ModuleList(head(d, config.sim_head_hidden, 1) for _ in SIM_KEYS)
         for module in (self.visual_projector, self.ego_status_encoder, self.traj_projector, self.decoder):
             init_normal(module)
         for head_module in (self.offset_head, self.imitation_head, self.sim_heads):

@@ -17,7 +17,9 @@ from typing import Any
 
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES
 
-PRESET_NAMES = ("paper", "cpu")
+# ``paper-tiny``: the paper's topology at test widths (the authors'-code parity fixtures write it).
+PRESET_NAMES = ("paper", "cpu", "paper-tiny")
+CANDIDATE_ENCODERS = ("planner", "simulation")
 LATENT_CHANNELS = 16  # CogVideoX latent width, both presets
 SPATIAL_COMPRESSION = 8
 TEMPORAL_COMPRESSION = 4
@@ -92,6 +94,31 @@ class WorldDriveConfig:
     # ``paper``, on for ``cpu``; a checkpoint's config.json decides (older ones lack the key: off).
     dit_trajectory_adaln: bool = False
     scheduler: dict[str, Any] = field(default_factory=lambda: dict(COGVIDEOX_SCHEDULER))
+    # Score-head hidden widths (Linear d -> hidden -> out). The authors derive them from d
+    # (``worlddrive_planner.py``: imitation d/8, offset d/4, simulation 128; ``worlddrive_refiner.py``:
+    # reward d/4); these defaults are the cpu preset's.
+    imitation_head_hidden: int = 64
+    offset_head_hidden: int = 128
+    sim_head_hidden: int = 128
+    reward_head_hidden: int = 128
+    # Parity with the authors' code (docs/model.md, "Parity with the authors' code"); every switch
+    # defaults to the cpu preset's behaviour, so checkpoints whose config lacks a key load as before.
+    # The authors' sin-cos layouts: diffusers ``get_3d_sincos_pos_embed`` over the planner's visual
+    # tokens, ``get_2d_sincos_pos_embed`` (base-size rescaled) over the rewarder's queries.
+    authors_positions: bool = False
+    # The planner's visual projector with timm ``Mlp`` dropout placement (after GELU and after fc2).
+    projector_dropout_timm: bool = False
+    # 3D RoPE (``image_rotary_emb``) in every TA-DiT block, beside the sin-cos absolute positions.
+    dit_rotary: bool = False
+    # The history clip [4 zeros; 4 frames] VAE-encoded as one 8-frame chunk (the authors) instead of two
+    # 4-frame causal chunks with a cached zero chunk.
+    history_single_chunk: bool = False
+    # A second TA-DiT (with its own adapter and trajectory encoder) at world_model_image_size for
+    # /simulate and the rewarder's targets; the first one is then the planner-size representation model.
+    simulation_world_model: bool = False
+    # Whose trajectory encoder embeds the rewarder's candidates: the planner's copy, or the simulation
+    # world model's (the authors' evaluation, ``trajencoder_wm`` in ``worlddrive_agent.py``).
+    rewarder_candidate_encoder: str = "planner"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESET_NAMES:
@@ -109,6 +136,10 @@ class WorldDriveConfig:
             raise ValueError("trajectory_dim must equal planner_dim (candidate tokens feed the rewarder)")
         if not 1 <= self.topk <= 16:
             raise ValueError("topk must be within 1..16")
+        if self.rewarder_candidate_encoder not in CANDIDATE_ENCODERS:
+            raise ValueError(f"rewarder_candidate_encoder must be one of {list(CANDIDATE_ENCODERS)}")
+        if self.rewarder_candidate_encoder == "simulation" and not self.simulation_world_model:
+            raise ValueError("rewarder_candidate_encoder 'simulation' needs simulation_world_model")
 
     # Derived sizes, defined once here.
     @property
@@ -183,6 +214,16 @@ def paper_config() -> WorldDriveConfig:
         trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=1024, dropout=0.0),
         default_simulation_steps=50,
         max_plan_batch=8,
+        imitation_head_hidden=64,
+        offset_head_hidden=128,
+        sim_head_hidden=128,
+        reward_head_hidden=128,
+        authors_positions=True,
+        projector_dropout_timm=True,
+        dit_rotary=True,
+        history_single_chunk=True,
+        simulation_world_model=True,
+        rewarder_candidate_encoder="simulation",
     )
 
 
@@ -216,10 +257,41 @@ def cpu_config() -> WorldDriveConfig:
     )
 
 
+def paper_tiny_config() -> WorldDriveConfig:
+    """The paper's topology and every authors'-parity switch at test widths: the shapes at which
+    ``tools/parity/make_authors_fixtures.py`` runs the authors' code (the widths their code derives
+    from d follow it: head hiddens d/8 and d/4, trajectory hidden 2d, rewarder FFN 2d)."""
+    return dataclasses.replace(
+        paper_config(),
+        preset="paper-tiny",
+        planner_image_size=(64, 128),
+        world_model_image_size=(32, 64),
+        vae_block_out_channels=(4, 8, 16, 16),
+        vae_layers_per_block=1,
+        vae_norm_num_groups=4,
+        num_anchors=16,
+        trajectory_hidden=128,
+        trajectory_dim=64,
+        dit_layers=2,
+        dit_heads=2,
+        dit_head_dim=16,
+        planner_dim=64,
+        planner_decoder=DecoderConfig(layers=2, heads=4, ffn=128, dropout=0.3),
+        scene_decoder=DecoderConfig(layers=4, heads=8, ffn=128, dropout=0.3),
+        trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=128, dropout=0.0),
+        imitation_head_hidden=8,
+        offset_head_hidden=16,
+        reward_head_hidden=16,
+        default_simulation_steps=2,
+    )
+
+
 def get_config(preset: str) -> WorldDriveConfig:
     """The config of a named preset."""
     if preset == "paper":
         return paper_config()
     if preset == "cpu":
         return cpu_config()
+    if preset == "paper-tiny":
+        return paper_tiny_config()
     raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.layers import TransformerDecoder, head, init_normal, sincos_2d
+from model.layers import TransformerDecoder, head, init_normal, query_positions_authors, sincos_2d
 from model.presets import LATENT_CHANNELS, WorldDriveConfig
 
 # Bradley-Terry pair selection (``PairwiseRankingLoss`` in the authors'
@@ -55,13 +55,14 @@ class FutureAwareRewarder(nn.Module):
         self.register_buffer("candidate_std", torch.ones(d))
         # 1. Future-scene queries with positions over the world-model latent grid.
         self.future_queries = nn.Embedding(config.num_future_queries, d)
-        self.register_buffer("query_positions", sincos_2d(d, *self.latent_size), persistent=False)
+        positions = query_positions_authors if config.authors_positions else sincos_2d
+        self.register_buffer("query_positions", positions(d, *self.latent_size), persistent=False)
         # 2. Future-scene decoder and the projection into the world model's latent space.
         self.scene_decoder = TransformerDecoder(d, config.scene_decoder)
         self.latent_proj = nn.Linear(d, LATENT_CHANNELS)
         # 3. Future-aware trajectory decoder and the reward MLP.
         self.trajectory_decoder = TransformerDecoder(d, config.trajectory_decoder)
-        self.reward_head = head(d, 128, 1)
+        self.reward_head = head(d, config.reward_head_hidden, 1)
         init_normal(self)
         self._query_cache: tuple[tuple, tuple[torch.Tensor, torch.Tensor]] | None = None
 

@@ -82,6 +82,9 @@ class CogVideoXVAE(nn.Module):
         # Runtime knobs, not architecture: bf16 autocast for encoding and for decoding.
         self.autocast_bf16 = autocast_bf16
         self.decode_bf16 = decode_bf16
+        # Architecture (``history_single_chunk`` of the config, set by WorldDrive): the history clip as
+        # one 8-frame chunk, as the authors encode it.
+        self.single_chunk_history = False
         self._padding_cache: dict[tuple, tuple[torch.Tensor, dict]] = {}
 
     @property
@@ -138,6 +141,8 @@ class CogVideoXVAE(nn.Module):
         batch, num_frames = frames.shape[:2]
         if num_frames != NUM_HISTORY_FRAMES:
             raise ValueError(f"expected {NUM_HISTORY_FRAMES} history frames, got {num_frames}")
+        if self.single_chunk_history:
+            return self.encode_history_single_chunk(frames, sample, generator)
         if batch == 1 and not sample and frames.device.type == "cpu" and not self.autocast_bf16:
             # oneDNN's fp32 Conv3d takes a slower path at batch 1 than at batch 2 on CPU, so a single
             # row is encoded as two identical rows and the first is kept. Same values.
@@ -150,6 +155,23 @@ class CogVideoXVAE(nn.Module):
         moments = torch.cat(
             [padding_moments.float().expand(batch, -1, -1, -1, -1), real_moments.float()], dim=2
         )
+        return self._to_latents(moments, sample, generator)
+
+    def encode_history_single_chunk(
+        self, frames: torch.Tensor, sample: bool = False, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """The authors' history encode: ``vae.encode`` of the clip [4 zero frames; 4 frames] as one 8-frame
+        chunk (``TrajWorldFeatureBuilder._get_camera_feature`` in
+        ``navsim/agents/worlddrive/worlddrive_features.py``; diffusers' default frame batch is 8). The
+        GroupNorm statistics span the zero frames, so nothing is cached."""
+        clip = torch.cat([torch.zeros_like(frames), frames], dim=1).transpose(1, 2)
+        previous = self.vae.num_sample_frames_batch_size
+        self.vae.num_sample_frames_batch_size = clip.shape[2]
+        try:
+            with self._autocast(frames.device):
+                moments = self.vae._encode(clip)
+        finally:
+            self.vae.num_sample_frames_batch_size = previous
         return self._to_latents(moments, sample, generator)
 
     def encode_history_reference(self, frames: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from diffusers import CogVideoXDDIMScheduler, CogVideoXDPMScheduler, CogVideoXTransformer3DModel
-from diffusers.models.embeddings import TimestepEmbedding
+from diffusers.models.embeddings import TimestepEmbedding, get_3d_rotary_pos_embed
 from torch import nn
 
 from model.presets import (
@@ -25,11 +25,14 @@ from model.presets import (
     HISTORY_LATENT_FRAMES,
     LATENT_CHANNELS,
     PATCH_SIZE,
+    SPATIAL_COMPRESSION,
     TEMPORAL_COMPRESSION,
     WorldDriveConfig,
 )
 
 TOTAL_LATENT_FRAMES = HISTORY_LATENT_FRAMES + FUTURE_LATENT_FRAMES  # 5
+# CogVideoX's base resolution (pixels, H x W): the RoPE grid is a crop of it.
+ROTARY_BASE_SIZE = (480, 720)
 SAMPLERS = ("dpm", "ddim")
 TRAJECTORY_EMBEDDING_WEIGHT = "time_embedding.cond_proj.weight"
 
@@ -78,6 +81,46 @@ def add_trajectory_embedding(transformer: CogVideoXTransformer3DModel, trajector
     transformer.time_embedding = new
 
 
+def rotary_crop_region(
+    grid: tuple[int, int], base: tuple[int, int]
+) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The token grid's (top, left), (bottom, right) inside the base grid, resized to fit and centred
+    (``get_resize_crop_region_for_grid`` of the authors' ``navsim/agents/worlddrive/blocks/embeddings.py``,
+    as in diffusers' CogVideoX pipeline; Python's ``round``)."""
+    height, width = grid
+    base_h, base_w = base
+    if height / width > base_h / base_w:
+        resize_h, resize_w = base_h, int(round(base_h / height * width))
+    else:
+        resize_h, resize_w = int(round(base_w / width * height)), base_w
+    top = int(round((base_h - resize_h) / 2.0))
+    left = int(round((base_w - resize_w) / 2.0))
+    return (top, left), (top + resize_h, left + resize_w)
+
+
+def rotary_embedding(
+    latent_size: tuple[int, int], frames: int, head_dim: int, device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """CogVideoX 3D RoPE (cos, sin), each (frames * h/2 * w/2, head_dim), for latents of ``latent_size``.
+
+    diffusers' ``get_3d_rotary_pos_embed`` over the patch grid cropped from the 480x720 base, as the
+    authors' ``prepare_rotary_positional_embeddings`` (``navsim/agents/worlddrive/blocks/embeddings.py``,
+    called by ``TrajWorldModel.step_eval`` in ``worlddrive_generator.py`` and by
+    ``ta_dwm/models/diffusion.py``).
+    """
+    grid = (latent_size[0] // PATCH_SIZE, latent_size[1] // PATCH_SIZE)
+    unit = SPATIAL_COMPRESSION * PATCH_SIZE
+    base = (ROTARY_BASE_SIZE[0] // unit, ROTARY_BASE_SIZE[1] // unit)
+    cos, sin = get_3d_rotary_pos_embed(
+        embed_dim=head_dim,
+        crops_coords=rotary_crop_region(grid, base),
+        grid_size=grid,
+        temporal_size=frames,
+        device=device,
+    )
+    return cos, sin
+
+
 def make_scheduler(
     scheduler_config: dict, sampler: str = "dpm"
 ) -> CogVideoXDPMScheduler | CogVideoXDDIMScheduler:
@@ -107,6 +150,18 @@ class TrajectoryAwareDiT(nn.Module):
         super().__init__()
         self.transformer = transformer if transformer is not None else build_transformer(config)
         self.scheduler_config = dict(config.scheduler)
+        self.rotary = config.dit_rotary
+        self.head_dim = config.dit_head_dim
+        self._rotary_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def rotary_embedding(self, frames: int, height: int, width: int, device: torch.device) -> tuple | None:
+        """The 3D RoPE for (frames, height, width) latents, or None without ``dit_rotary`` (cached)."""
+        if not self.rotary:
+            return None
+        key = (int(frames), int(height), int(width), device)
+        if key not in self._rotary_cache:
+            self._rotary_cache[key] = rotary_embedding((height, width), frames, self.head_dim, device)
+        return self._rotary_cache[key]
 
     @property
     def patch_proj(self) -> nn.Conv2d:
@@ -131,11 +186,13 @@ class TrajectoryAwareDiT(nn.Module):
         model_input = torch.cat([noisy, condition.to(noisy.dtype)], dim=2)
         tokens = tokens.to(noisy.dtype)
         pooled = tokens.mean(dim=1) if self.transformer.time_embedding.cond_proj is not None else None
+        frames, height, width = noisy.shape[1], noisy.shape[3], noisy.shape[4]
         return self.transformer(
             hidden_states=model_input,
             encoder_hidden_states=tokens,
             timestep=timestep,
             timestep_cond=pooled,
+            image_rotary_emb=self.rotary_embedding(frames, height, width, noisy.device),
             return_dict=False,
         )[0]
 
@@ -148,12 +205,14 @@ class TrajectoryAwareDiT(nn.Module):
         seed: int | Sequence[int] = 0,
         sampler: str = "dpm",
         on_step: Callable[[int, int], None] | None = None,
+        initial_latents: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample future latents (B, 3, 16, h, w) from adapted history (B, 2, 16, h, w) and tokens (B, K, D).
 
         Row i's initial noise and the DPM solver's noise come from row i's own generator, so a
         batched call equals per-row calls with the same seeds. ``on_step(i, steps)`` runs after each
-        denoising step; an exception raised there aborts the loop.
+        denoising step; an exception raised there aborts the loop. ``initial_latents`` (B, 5, 16, h, w)
+        replaces the initial noise (e.g. to replay another implementation's draw).
         """
         if steps < 1:
             raise ValueError("steps must be at least 1")
@@ -164,7 +223,10 @@ class TrajectoryAwareDiT(nn.Module):
         scheduler.set_timesteps(steps, device=device)
         timesteps = scheduler.timesteps
         shape = (TOTAL_LATENT_FRAMES, channels, height, width)
-        latents = torch.stack([torch.randn(shape, generator=g) for g in generators]).to(device)
+        if initial_latents is None:
+            latents = torch.stack([torch.randn(shape, generator=g) for g in generators]).to(device)
+        else:
+            latents = initial_latents.float().to(device)
         latents = latents * scheduler.init_noise_sigma
         condition = self.condition(adapted_history.float())
         previous_x0 = None

@@ -53,6 +53,23 @@ from model.world_model import (
 MAX_TOP_K = 16
 
 
+class SimulationWorldModel(nn.Module):
+    """The second TA-DiT, at ``world_model_image_size``, with its own visual adapter and trajectory
+    encoder (``simulation_world_model``): it generates /simulate's futures and the rewarder's L_align
+    targets, while the first TA-DiT is the planner-size representation model the planner inherits from.
+
+    The authors' two TA-DWMs: the 512x1024 one behind the planner and the 256x512 one that stage 2
+    loads as ``trajworldmodel`` with ``adapters_wm`` and ``trajencoder_wm``
+    (``navsim/agents/worlddrive/worlddrive_agent.py``, ``initialize``).
+    """
+
+    def __init__(self, config: WorldDriveConfig) -> None:
+        super().__init__()
+        self.adapter = VisualAdapter(config.adapter_hidden)
+        self.trajectory_encoder = TrajectoryEncoder(config.trajectory_hidden, config.trajectory_dim)
+        self.world_model = TrajectoryAwareDiT(config)
+
+
 def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
     """(VAE bf16, networks bf16) defaults. On CUDA everything runs in bf16. On CPU the ``cpu`` preset
     runs in fp32, so training and ``worlddrive eval`` give the same numbers on every CPU (bf16 results
@@ -143,6 +160,9 @@ class WorldDrive(nn.Module):
         )
         # 4. Rewarder.
         self.rewarder = FutureAwareRewarder(config)
+        # 5. The simulation world model (a second TA-DiT), where the config has one.
+        self.simulation = SimulationWorldModel(config) if config.simulation_world_model else None
+        self.vae.single_chunk_history = config.history_single_chunk
         self.vae_bf16 = False  # runtime precision knobs, see set_autocast
         self.network_bf16 = False
         self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
@@ -187,6 +207,8 @@ class WorldDrive(nn.Module):
                 vae = CogVideoXVAE(load_pretrained_vae(cogvideox_path))
                 world_model = TrajectoryAwareDiT(config, load_pretrained_transformer(cogvideox_path, config))
                 model = cls(config, vocabulary, vae=vae, world_model=world_model)
+                if model.simulation is not None:  # both TA-DiTs start from CogVideoX-2B
+                    model.simulation.world_model.load_state_dict(world_model.state_dict())
             elif device.type == "meta":
                 with torch.device("meta"):
                     model = cls(config, vocabulary)
@@ -290,6 +312,8 @@ class WorldDrive(nn.Module):
         if self.config.dit_trajectory_adaln:
             return
         add_trajectory_embedding(self.world_model.transformer, self.config.trajectory_dim)
+        if self.simulation is not None:
+            add_trajectory_embedding(self.simulation.world_model.transformer, self.config.trajectory_dim)
         self.config = dataclasses.replace(self.config, dit_trajectory_adaln=True)
 
     # ----------------------------------------------------------------------------- properties
@@ -301,6 +325,21 @@ class WorldDrive(nn.Module):
     def anchors(self) -> torch.Tensor:
         """(N, 8, 3) vocabulary anchors on the model's device."""
         return self.planner.anchors
+
+    @property
+    def simulation_parts(self) -> tuple[VisualAdapter, TrajectoryEncoder, TrajectoryAwareDiT]:
+        """The adapter, trajectory encoder and TA-DiT that simulate (and make the rewarder's targets):
+        the simulation world model's where the config has one, else the one world model's."""
+        if self.simulation is not None:
+            return self.simulation.adapter, self.simulation.trajectory_encoder, self.simulation.world_model
+        return self.adapter, self.trajectory_encoder, self.world_model
+
+    @property
+    def candidate_encoder(self) -> TrajectoryEncoder:
+        """The trajectory encoder that embeds the rewarder's candidates (``rewarder_candidate_encoder``)."""
+        if self.config.rewarder_candidate_encoder == "simulation" and self.simulation is not None:
+            return self.simulation.trajectory_encoder
+        return self.planner.trajectory_encoder
 
     @property
     def planner_image_size(self) -> tuple[int, int]:
@@ -369,11 +408,12 @@ class WorldDrive(nn.Module):
         return frames.to(self.device, torch.float32)
 
     # ----------------------------------------------------------------------------- plan
-    def encode_history(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8)."""
+    def encode_history(self, frames: torch.Tensor, adapter: VisualAdapter | None = None) -> torch.Tensor:
+        """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8); ``adapter`` defaults to the
+        planner's."""
         latents = self.vae.encode_history(frames)
         with self._autocast():
-            return self.adapter(latents).float()
+            return (self.adapter if adapter is None else adapter)(latents).float()
 
     @torch.inference_mode()
     def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int | Sequence[int] = 5) -> PlanOutput:
@@ -461,13 +501,15 @@ class WorldDrive(nn.Module):
     ) -> torch.Tensor:
         """Rewards (B, K) from the planner's visual tokens (B, T, d) and candidates (B, K, 8, 3), eagerly."""
         with self._autocast():
-            tokens = self.planner.trajectory_encoder.encode_candidates(anchors, offsets)
+            tokens = self.candidate_encoder.encode_candidates(anchors, offsets)
             return self.rewarder(visual_tokens, tokens).rewards
 
     # ----------------------------------------------------------------------------- simulate
     def trajectory_tokens(self, trajectories: torch.Tensor) -> torch.Tensor:
-        """(B, 8, 3) trajectories -> (B, K, D) world-model tokens (K nearest anchors + offsets)."""
-        return self.trajectory_encoder(trajectories.float(), self.anchors, self.config.topk)
+        """(B, 8, 3) trajectories -> (B, K, D) tokens for the simulating world model (K nearest anchors
+        + offsets, through that model's trajectory encoder)."""
+        encoder = self.simulation_parts[1]
+        return encoder(trajectories.float(), self.anchors, self.config.topk)
 
     @torch.inference_mode()
     def generate_latents(
@@ -485,15 +527,14 @@ class WorldDrive(nn.Module):
         rounding only, at most one uint8 level after decoding) and row by row under bf16 autocast, whose
         kernels round differently at other batch sizes.
         """
+        adapter, _, world_model = self.simulation_parts
         if self.vae.autocast_bf16:
-            adapted = torch.cat([self.encode_history(row[None]) for row in frames])
+            adapted = torch.cat([self.encode_history(row[None], adapter) for row in frames])
         else:
-            adapted = self.encode_history(frames)
+            adapted = self.encode_history(frames, adapter)
         with self._autocast():
             tokens = self.trajectory_tokens(trajectories)
-            return self.world_model.generate(
-                adapted, tokens, steps, seed=seed, sampler=sampler, on_step=on_step
-            )
+            return world_model.generate(adapted, tokens, steps, seed=seed, sampler=sampler, on_step=on_step)
 
     @torch.inference_mode()
     def simulate(
@@ -548,7 +589,8 @@ class WorldDrive(nn.Module):
         ``navsim/agents/worlddrive/worlddrive_agent.py``).
         """
         batch, num_candidates = candidates.shape[:2]
-        adapted = self.encode_history(low_frames.to(self.device))
+        adapter, _, world_model = self.simulation_parts
+        adapted = self.encode_history(low_frames.to(self.device), adapter)
         adapted = adapted.repeat_interleave(num_candidates, dim=0)
         seeds = [int(seed)] * batch if isinstance(seed, int) else list(seed)
         row_seeds = [s for s in seeds for _ in range(num_candidates)]
@@ -556,8 +598,8 @@ class WorldDrive(nn.Module):
             tokens = self.trajectory_tokens(
                 candidates.reshape(batch * num_candidates, NUM_POSES, 3).to(self.device)
             )
-            future = self.world_model.generate(adapted, tokens, steps=1, seed=row_seeds)
+            future = world_model.generate(adapted, tokens, steps=1, seed=row_seeds)
         return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
-__all__ = ["PlanOutput", "PlanStages", "WorldDrive", "default_precision", "fast_bf16"]
+__all__ = ["PlanOutput", "PlanStages", "SimulationWorldModel", "WorldDrive", "default_precision", "fast_bf16"]

@@ -88,7 +88,7 @@ class PlanRuntime:
         self, visual_tokens: torch.Tensor, anchors: torch.Tensor, offsets: torch.Tensor
     ) -> torch.Tensor:
         with self.model._autocast():
-            tokens = self.model.planner.trajectory_encoder.encode_candidates(anchors, offsets)
+            tokens = self.model.candidate_encoder.encode_candidates(anchors, offsets)
             return self.model.rewarder(visual_tokens, tokens).rewards
 
     @property

@@ -99,7 +99,7 @@ class RewarderStage(nn.Module):
         super().__init__()
         if model.training:
             raise ValueError("build export stages from a model in eval mode")
-        self.trajectory_encoder = model.planner.trajectory_encoder
+        self.trajectory_encoder = model.candidate_encoder
         self.rewarder = model.rewarder
         self.training = False
 
