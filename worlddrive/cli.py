@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "model.evaluation.cli",  # eval baselines|plan|world-model|planner-heads, bench data
     "model.training.cli",  # train vae|world-model|planner|rewarder|all
     "model.export.cli",  # export
+    "model.convert.cli",  # convert authors
     "service.cli",  # serve
     "worker.cli",  # worker
 )
@@ -27,6 +28,7 @@ TOOLS_MODULE = "tools.cli"  # bench model|plan|simulate|simulate-faults, loadtes
 # Command groups: `worlddrive <group> <command>`.
 GROUPS: dict[str, str] = {
     "bench": "latency and throughput benchmarks",
+    "convert": "convert other releases' weights into checkpoints",
     "eval": "evaluation on the procedural benchmark",
     "train": "training phases of the curriculum",
 }

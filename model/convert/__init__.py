@@ -1,0 +1,1 @@
+"""Converters from other releases' weight files into WorldDrive checkpoint directories."""
