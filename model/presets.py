@@ -119,6 +119,9 @@ class WorldDriveConfig:
     # Whose trajectory encoder embeds the rewarder's candidates: the planner's copy, or the simulation
     # world model's (the authors' evaluation, ``trajencoder_wm`` in ``worlddrive_agent.py``).
     rewarder_candidate_encoder: str = "planner"
+    # How a trajectory picks the K anchors of its world-model tokens (model.vocabulary.nearest_anchors):
+    # "l2" (the 24-d distance used everywhere else) or "xy_path" (the authors' agent at inference).
+    token_anchor_metric: str = "l2"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESET_NAMES:
@@ -136,6 +139,8 @@ class WorldDriveConfig:
             raise ValueError("trajectory_dim must equal planner_dim (candidate tokens feed the rewarder)")
         if not 1 <= self.topk <= 16:
             raise ValueError("topk must be within 1..16")
+        if self.token_anchor_metric not in ("l2", "xy_path"):
+            raise ValueError("token_anchor_metric must be 'l2' or 'xy_path'")
         if self.rewarder_candidate_encoder not in CANDIDATE_ENCODERS:
             raise ValueError(f"rewarder_candidate_encoder must be one of {list(CANDIDATE_ENCODERS)}")
         if self.rewarder_candidate_encoder == "simulation" and not self.simulation_world_model:
@@ -224,6 +229,7 @@ def paper_config() -> WorldDriveConfig:
         history_single_chunk=True,
         simulation_world_model=True,
         rewarder_candidate_encoder="simulation",
+        token_anchor_metric="xy_path",
     )
 
 

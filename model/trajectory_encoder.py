@@ -40,8 +40,11 @@ class TrajectoryEncoder(nn.Module):
         """(B, K, 8, 3) anchors and offsets -> (B, K, dim) candidate tokens e_k."""
         return self.encode_anchors(anchors) + self.encode_offsets(offsets)
 
-    def forward(self, trajectories: torch.Tensor, anchors: torch.Tensor, k: int) -> torch.Tensor:
-        """trajectories (B, 8, 3), vocabulary anchors (N, 8, 3) -> K tokens (B, k, dim)."""
-        indices = nearest_anchors(trajectories, anchors, k)  # (B, k)
+    def forward(
+        self, trajectories: torch.Tensor, anchors: torch.Tensor, k: int, metric: str = "l2"
+    ) -> torch.Tensor:
+        """trajectories (B, 8, 3), vocabulary anchors (N, 8, 3) -> K tokens (B, k, dim); ``metric`` picks
+        the nearest anchors (:func:`model.vocabulary.nearest_anchors`)."""
+        indices = nearest_anchors(trajectories, anchors, k, metric)  # (B, k)
         chosen = anchors.to(trajectories.device)[indices]  # (B, k, 8, 3)
         return self.encode_candidates(chosen, trajectories[:, None].to(chosen.dtype) - chosen)

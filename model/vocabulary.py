@@ -50,9 +50,29 @@ def anchor_distances(trajectories: torch.Tensor, anchors: torch.Tensor) -> torch
     return torch.cdist(flat_t[None], flat_a[None], compute_mode="donot_use_mm_for_euclid_dist")[0]
 
 
-def nearest_anchors(trajectories: torch.Tensor, anchors: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices (B, k) of the k nearest anchors under :func:`anchor_distances`, nearest first."""
-    distances = anchor_distances(trajectories, anchors)
+def xy_path_distances(trajectories: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    """The authors' agent-side token distance: the sum over the 8 poses of the xy Euclidean distance
+    (heading ignored; ``TrajEncoder.get_traj_indices_offset`` in
+    ``navsim/agents/worlddrive/worlddrive_planner.py``).
+    trajectories (B, 8, 3), anchors (N, 8, 3) -> (B, N)."""
+    diffs = trajectories[:, None, :, :2].float() - anchors[None, :, :, :2].float().to(trajectories.device)
+    return torch.sqrt((diffs**2).sum(dim=-1)).sum(dim=-1)
+
+
+TOKEN_METRICS = ("l2", "xy_path")
+
+
+def nearest_anchors(
+    trajectories: torch.Tensor, anchors: torch.Tensor, k: int, metric: str = "l2"
+) -> torch.Tensor:
+    """Indices (B, k) of the k nearest anchors, nearest first: under :func:`anchor_distances` (``l2``), or
+    :func:`xy_path_distances` (``xy_path``, the authors' world-model tokens at inference)."""
+    if metric == "xy_path":
+        distances = xy_path_distances(trajectories, anchors)
+    elif metric == "l2":
+        distances = anchor_distances(trajectories, anchors)
+    else:
+        raise ValueError(f"metric must be one of {list(TOKEN_METRICS)}, got {metric!r}")
     return torch.topk(distances, k, dim=1, largest=False, sorted=True).indices
 
 

@@ -509,7 +509,7 @@ class WorldDrive(nn.Module):
         """(B, 8, 3) trajectories -> (B, K, D) tokens for the simulating world model (K nearest anchors
         + offsets, through that model's trajectory encoder)."""
         encoder = self.simulation_parts[1]
-        return encoder(trajectories.float(), self.anchors, self.config.topk)
+        return encoder(trajectories.float(), self.anchors, self.config.topk, self.config.token_anchor_metric)
 
     @torch.inference_mode()
     def generate_latents(

@@ -124,6 +124,22 @@ def test_simulation_dit_step_matches(model: WorldDrive, io: dict[str, torch.Tens
     close(future, io["dit_step"][:, 2:])
 
 
+def test_world_model_tokens_match(model: WorldDrive, io: dict[str, torch.Tensor]) -> None:
+    """Their stage-2 agent's tokens for the plan (``trajencoder(traj_train=False)``: the planner's copy of
+    the encoder, the summed-xy anchor distance)."""
+    with torch.no_grad():
+        tokens = model.planner.trajectory_encoder(
+            io["plan"], model.anchors, model.config.topk, model.config.token_anchor_metric
+        )
+    close(tokens, io["dit_tokens"])
+    with torch.no_grad():
+        encoder = model.planner.trajectory_encoder
+        tokens = encoder(io["token_trajectories"], model.anchors, model.config.topk, "xy_path")
+        close(tokens, io["token_tokens"])
+        l2_tokens = encoder(io["token_trajectories"], model.anchors, model.config.topk, "l2")
+    assert (l2_tokens - io["token_tokens"]).abs().max() > 1e-3  # the metric matters here
+
+
 def test_representation_dit_forward_matches(model: WorldDrive, io: dict[str, torch.Tensor]) -> None:
     world_model = model.world_model
     with torch.no_grad():

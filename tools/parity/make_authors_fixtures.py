@@ -406,6 +406,13 @@ def main() -> None:
             rep_velocity=velocity,
         )
 
+        # World-model tokens of trajectories whose nearest anchors differ between distances (heading
+        # errors), through their agent-side encoder (summed-xy distance).
+        base = torch.from_numpy(vocab[[1, 5, 9, 13]])
+        wobble = torch.randn(base.shape, generator=gen) * torch.tensor([1.5, 0.8, 0.6])
+        io["token_trajectories"] = base + wobble
+        io["token_tokens"] = evaluator.trajencoder(io["token_trajectories"], traj_train=False)
+
     torch.save(
         {k: v.detach().float().contiguous() if v.is_floating_point() else v for k, v in io.items()},
         out / "io.pt",
