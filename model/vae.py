@@ -9,8 +9,9 @@ chunk is all zeros, so its latent frame and the conv cache it leaves are constan
 :meth:`CogVideoXVAE.encode_history` computes them once per image size and then encodes only the 4
 real frames. The authors encode the 8 frames as one chunk, where GroupNorm statistics also span
 the zero frames, which makes the zero part input-dependent and uncachable; the two differ only in
-those GroupNorm statistics. This module uses the chunked definition everywhere (training caches,
-planner, world model) so the cached path is exact.
+those GroupNorm statistics. The chunked definition is the default everywhere (training caches,
+planner, world model) so the cached path is exact; ``history_single_chunk`` (the ``paper`` preset)
+switches to the authors' one-chunk encode (:meth:`CogVideoXVAE.encode_history_single_chunk`).
 
 Latents are the posterior mean times ``scaling_factor`` (the authors cache one ``sample()``;
 ``sample=True`` with a generator gives that for training). Layout is (B, F, 16, h, w).

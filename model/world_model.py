@@ -7,7 +7,9 @@ adapted clean history latents, zero-padded in time to 5 frames, are concatenated
 the noisy 5-frame latents (``in_channels`` 32). v-prediction with CogVideoX's DPM or DDIM
 scheduler (zero terminal SNR, trailing spacing); the 3 output frames after the 2 history frames are
 the future latents (0.5 .. 4.5 s). The authors' ``ta_dwm/models/cogvideox.py`` and
-``navsim/agents/worlddrive/worlddrive_generator.py`` build the same.
+``navsim/agents/worlddrive/worlddrive_generator.py`` build the same; their ``cond_proj`` is diffusers'
+``text_proj``, and they also pass CogVideoX's 3D RoPE to every block beside the sin-cos positions
+(``dit_rotary``: :func:`rotary_embedding`).
 """
 
 from __future__ import annotations

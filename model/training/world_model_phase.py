@@ -44,6 +44,7 @@ class WorldModelObjective(Objective):
         self.world_model = model.world_model
         self.register_buffer("anchors", model.anchors.detach().clone(), persistent=False)
         self.topk = model.config.topk
+        self.token_metric = model.config.token_anchor_metric
         self.latents = latents
         self.frames = frames
         self.counterfactual_fraction = counterfactual_fraction
@@ -78,7 +79,9 @@ class WorldModelObjective(Objective):
     def forward(self, batch, generator):
         history = batch["history"].float()
         adapted = self.adapter(history)
-        tokens = self.trajectory_encoder(batch["trajectory"].float(), self.anchors, self.topk)
+        tokens = self.trajectory_encoder(
+            batch["trajectory"].float(), self.anchors, self.topk, self.token_metric
+        )
         loss = world_model_loss(
             self.world_model, history, batch["future"].float(), adapted, tokens, generator=generator
         )
