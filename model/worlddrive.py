@@ -13,7 +13,8 @@ One trajectory encoder per role: the world model conditions on its own ``traject
 planner's queries and the rewarder's candidate tokens e_k use the planner's frozen copy (equal to
 the world model's at inheritance). With ``simulation_world_model`` (the ``paper`` preset) a second
 TA-DiT, ``simulation`` (own adapter and trajectory encoder, at the world-model size), simulates and
-makes the rewarder's targets, and ``rewarder_candidate_encoder`` may point e_k at its encoder. The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
+makes the rewarder's targets, and ``rewarder_candidate_encoder`` may point e_k at its encoder.
+The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
 is inconsistent here: its rewarder embeds candidates with the planner's trajectory encoder
 (``trajencoder``) in training but with the low-resolution world model's (``trajencoder_wm``) at
 evaluation.
