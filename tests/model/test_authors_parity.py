@@ -183,3 +183,17 @@ def test_a_missing_or_misshaped_tensor_is_an_error(tmp_path: Path) -> None:
     torch.save(container, root / "stage2.ckpt")
     with pytest.raises(ConversionError, match=r"visual_proj.bias.*\[7\]"):
         convert_authors(authors_files(root, stage1=False), tmp_path / "out", config=paper_tiny_config())
+
+
+def test_round_trip_through_the_authors_format(tmp_path: Path) -> None:
+    """Our model written in their containers (tools/parity/authors_format.py) converts back exactly."""
+    from tools.parity.authors_format import write_release
+
+    original = WorldDrive.from_preset("paper-tiny", seed=3)
+    files = write_release(original, tmp_path / "release")
+    out = convert_authors(
+        AuthorsFiles(**files), tmp_path / "converted", config=original.config, log=lambda _: None
+    )
+    converted = WorldDrive.from_pretrained(out).state_dict()
+    for name, tensor in original.state_dict().items():
+        assert torch.equal(converted[name], tensor), name
