@@ -7,7 +7,8 @@ is then the same code for every runtime):
 - :class:`EncoderStage`: frames (B, 4, 3, H, W) -> adapted history latents (B, 2, 16, h, w). The
   all-zero padding chunk's encoder output and conv cache are constants of the weights
   (``model.vae``): they are computed once here and become constants of the graph, so the graph
-  encodes only the 4 real frames, as the eager path does.
+  encodes only the 4 real frames, as the eager path does (with ``history_single_chunk``, the
+  ``paper`` preset's, the graph encodes the whole 8-frame clip, as eager does).
 - :class:`PlannerStage`: adapted latents, ego status (B, 8) -> the :class:`PlannerOutput` fields.
   The anchor queries and the first decoder self-attention block are weight-only constants too.
 - :class:`RewarderStage`: planner visual tokens (B, T, d), the top-k anchors and offsets
@@ -67,6 +68,11 @@ class EncoderStage(nn.Module):
         self.training = False
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        if self.vae.single_chunk_history:  # the authors' one 8-frame chunk: nothing to cache
+            clip = torch.cat([torch.zeros_like(frames), frames], dim=1).transpose(1, 2)
+            moments, _ = self.vae.vae.encoder(clip)
+            latents = self.vae._to_latents(moments.float(), sample=False, generator=None)
+            return self.adapter(latents).float()
         batch = frames.shape[0]
         cache = _map_cache(self._padding_cache, lambda t: t.expand(batch, *t.shape[1:]))
         clip = frames.transpose(1, 2)  # (B, 3, 4, H, W)

@@ -38,6 +38,21 @@ def test_stages_compute_what_the_eager_plan_path_computes(shipped, scenes):
         assert torch.equal(rewards, shipped.reward_candidates(eager, top.anchors, top.offsets))
 
 
+def test_stages_follow_the_paper_topology():
+    """paper-tiny: one-chunk history encode, the simulation model's candidate encoder."""
+    model = WorldDrive.from_preset("paper-tiny", seed=1)
+    model.set_autocast(False, False)
+    frames = torch.rand(2, 4, 3, *model.planner_image_size) * 2 - 1
+    stages = build_stages(model)
+    with torch.no_grad():
+        adapted = stages["encoders"](frames)
+        assert torch.equal(adapted, model.encode_history(frames))
+        out = PlannerOutput(*stages["planner"](adapted, torch.zeros(2, 8)))
+        top = select_top_k(out, model.anchors, 5)
+        rewards = stages["rewarder"](out.visual_tokens, top.anchors, top.offsets)
+        assert torch.equal(rewards, model.reward_candidates(out, top.anchors, top.offsets))
+
+
 @pytest.mark.parametrize("name", ["torchscript", *EXPORTED])
 def test_runtime_matches_eager_on_test_scenes(shipped, scenes, export_root, name):
     if name in runtimes.EXPORTED:
