@@ -196,6 +196,8 @@ class RewarderObjective(Objective):
         self.adapter = model.adapter
         for module in (self.planner, self.adapter):
             module.requires_grad_(False)
+        # The encoder of the candidates e_k (the config's rewarder_candidate_encoder), frozen.
+        self.encode_candidates = model.candidate_encoder.encode_candidates
         self.latents = latents
         root = Path(candidates_dir)
         self.candidates = {name: np.load(root / f"{name}.npy", mmap_mode="r") for name in CANDIDATE_FILES}
@@ -204,7 +206,7 @@ class RewarderObjective(Objective):
         # Standardise e_k with the statistics of these candidates (the encoder is frozen, so they are
         # constants; a resumed run restores the same values from its state).
         with torch.no_grad():
-            tokens = self.planner.trajectory_encoder.encode_candidates(
+            tokens = self.encode_candidates(
                 torch.from_numpy(np.array(self.candidates["anchors"])),
                 torch.from_numpy(np.array(self.candidates["offsets"])),
             )
@@ -225,7 +227,7 @@ class RewarderObjective(Objective):
     def forward(self, batch, generator):
         with torch.no_grad():
             visual = self.planner.visual_tokens(self.adapter(batch["history"].float()))
-            tokens = self.planner.trajectory_encoder.encode_candidates(batch["anchors"], batch["offsets"])
+            tokens = self.encode_candidates(batch["anchors"], batch["offsets"])
         output = self.rewarder(visual, tokens)
         rank = reward_loss(output.rewards, batch["pdms"])
         align = alignment_loss(output.future_latents, batch["targets"])
