@@ -4,6 +4,7 @@ after converting their checkpoint files with ``worlddrive convert authors``. fp3
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -197,3 +198,34 @@ def test_round_trip_through_the_authors_format(tmp_path: Path) -> None:
     converted = WorldDrive.from_pretrained(out).state_dict()
     for name, tensor in original.state_dict().items():
         assert torch.equal(converted[name], tensor), name
+
+
+def test_the_command_converts_and_names_what_is_wrong(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from worlddrive.cli import main
+
+    args = ["convert", "authors", "--tadwm-1024", str(FIXTURES / "tadwm_1024.pkl")]
+    args += ["--tadwm-512", str(FIXTURES / "tadwm_512.pkl"), "--stage2", str(FIXTURES / "stage2.ckpt")]
+    args += ["--anchors", str(FIXTURES / "anchors.npy"), "--cogvideox", str(FIXTURES / "cogvideox")]
+    args += ["--config", str(FIXTURES / "manifest.json")]
+    assert main([*args, "--out", str(tmp_path / "ok")]) == 0
+    config = WorldDrive.from_pretrained(tmp_path / "ok").config
+    assert dataclasses.replace(config, scheduler=paper_tiny_config().scheduler) == paper_tiny_config()
+    swapped = [a.replace("tadwm_512.pkl", "stage2.ckpt") if a.endswith("tadwm_512.pkl") else a for a in args]
+    assert main([*swapped, "--out", str(tmp_path / "bad")]) == 2
+    assert "model_state_dict" in capsys.readouterr().out
+
+
+def test_pickled_objects_need_trust_pickle(tmp_path: Path) -> None:
+    import argparse
+
+    root = tmp_path / "files"
+    shutil.copytree(FIXTURES, root)
+    container = torch.load(root / "stage2.ckpt", weights_only=True)
+    container["hyper_parameters"] = argparse.Namespace(lr=3e-4)  # a Lightning-style pickled object
+    torch.save(container, root / "stage2.ckpt")
+    files = authors_files(root, stage1=False)
+    with pytest.raises(ConversionError, match="--trust-pickle"):
+        convert_authors(files, tmp_path / "out", config=paper_tiny_config())
+    convert_authors(
+        files, tmp_path / "out", config=paper_tiny_config(), trust_pickle=True, log=lambda _: None
+    )

@@ -9,10 +9,13 @@ How to run it
    torchvision wheel that pip resolves does not load with the CPU torch, and timm hard-imports it)::
 
        python3.11 -m venv /tmp/authors-venv
-       /tmp/authors-venv/bin/pip install torch==2.13.0 diffusers==0.34.0 timm==1.0.31 einops numpy safetensors
-       /tmp/authors-venv/bin/pip uninstall -y torchvision   # if pip pulled it in
+       /tmp/authors-venv/bin/pip install diffusers==0.34.0 timm==1.0.31 einops numpy safetensors
+       /tmp/authors-venv/bin/pip install torch==2.13.0    # the CPU build, replacing what pip pulled in
+       /tmp/authors-venv/bin/pip uninstall -y torchvision  # if pip pulled it in
 
-2. The authors' repository checked out (or its ``navsim/`` and ``ta_dwm/`` exported) at DIR.
+2. The authors' repository checked out at DIR (``git archive`` of their commit can fail on a missing
+   asset; exporting ``navsim/__init__.py``, ``navsim/agents/`` and ``ta_dwm/`` file by file with
+   ``git show`` is enough).
 3. From the project root::
 
        /tmp/authors-venv/bin/python tools/parity/make_authors_fixtures.py --authors DIR \\
