@@ -30,7 +30,7 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 VOCABULARY_FILE = "vocabulary.json"
 # Buffers added after format version 1 was fixed; older checkpoints load them at their initial values.
-ADDED_LATER = ("rewarder.candidate_mean", "rewarder.candidate_std")
+ADDED_LATER = {"rewarder.candidate_mean": 0.0, "rewarder.candidate_std": 1.0}  # name -> initial value
 
 
 class CheckpointError(ValueError):
@@ -161,9 +161,9 @@ def matched_state(files: CheckpointFiles, expected: Mapping[str, torch.Tensor]) 
     checkpoint predates take the model's initial values)."""
     weights_path = files.root / WEIGHTS_FILE
     state = dict(files.state)
-    for name in ADDED_LATER:
+    for name, value in ADDED_LATER.items():
         if name in expected and name not in state:
-            state[name] = expected[name].clone()
+            state[name] = torch.full(tuple(expected[name].shape), value)
     missing = sorted(set(expected) - set(state))
     if missing:
         raise CheckpointError(

@@ -34,13 +34,15 @@ from typing import Protocol
 import cv2
 import numpy as np
 import torch
+from diffusers.models.embeddings import CogVideoXPatchEmbed
 from torch import nn
 
 from model.adapter import VisualAdapter
 from model.checkpoint import matched_state, read_checkpoint, write_checkpoint
+from model.layers import planner_positions_authors, query_positions_authors, sincos_2d
 from model.plan_graphs import PlanGraphs
 from model.planner import MultiModalPlanner, PlannerOutput, select_top_k
-from model.presets import WorldDriveConfig, get_config
+from model.presets import PATCH_SIZE, WorldDriveConfig, get_config
 from model.rewarder import FutureAwareRewarder
 from model.trajectory_encoder import TrajectoryEncoder
 from model.types import EGO_STATUS_DIM, NUM_HISTORY_FRAMES, NUM_POSES, InvalidInputError
@@ -235,8 +237,10 @@ class WorldDrive(nn.Module):
         strictly: a preset other than ``preset``, or a missing, extra or mis-shaped tensor, is a
         ``CheckpointError`` naming it."""
         files = read_checkpoint(path, expected_preset=preset)
-        model = cls(files.config, files.vocabulary)
-        model.load_state_dict(matched_state(files, model.state_dict()), strict=True)
+        with torch.device("meta"):  # shapes only: the weights come from the file (no random init)
+            model = cls(files.config, files.vocabulary)
+        model.load_state_dict(matched_state(files, model.state_dict()), strict=True, assign=True)
+        model.compute_constant_buffers()
         model.release = files.release
         model.planner.clear_query_cache()
         model.rewarder.clear_query_cache()
@@ -244,6 +248,31 @@ class WorldDrive(nn.Module):
         model.to(device)
         model.set_autocast(*default_precision(files.config.preset, torch.device(device)))
         return model
+
+    def compute_constant_buffers(self) -> None:
+        """(Re)compute the non-persistent buffers (sin-cos positions) on the CPU: a model built on the
+        meta device and loaded with ``assign=True`` has no values for them."""
+        config = self.config
+        h, w = config.planner_latent_size
+        planner_positions = planner_positions_authors if config.authors_positions else sincos_2d
+        query_positions = query_positions_authors if config.authors_positions else sincos_2d
+        self.planner.visual_positions = planner_positions(
+            config.planner_dim, h // PATCH_SIZE, w // PATCH_SIZE
+        )
+        self.rewarder.query_positions = query_positions(config.planner_dim, *config.world_model_latent_size)
+        for module in self.modules():
+            embedding = getattr(module, "pos_embedding", None)
+            if isinstance(module, CogVideoXPatchEmbed) and embedding is not None and embedding.is_meta:
+                module.pos_embedding = module._get_positional_embeddings(
+                    module.sample_height,
+                    module.sample_width,
+                    module.sample_frames,
+                    device=torch.device("cpu"),
+                )
+        left = [name for name, tensor in self.state_dict(keep_vars=True).items() if tensor.is_meta]
+        left += [name for name, buffer in self.named_buffers() if buffer.is_meta]
+        if left:
+            raise RuntimeError(f"tensors without values after loading: {sorted(set(left))}")
 
     def save_pretrained(self, path: str | Path, *, version: str | None = None) -> None:
         """Write config.json (with a release record: name, ``version``, source commit, date),

@@ -40,11 +40,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from diffusers.models.embeddings import CogVideoXPatchEmbed
 
 from model.checkpoint import write_checkpoint
-from model.layers import planner_positions_authors, query_positions_authors, sincos_2d
-from model.presets import PATCH_SIZE, WorldDriveConfig, get_config
+from model.presets import WorldDriveConfig, get_config
 from model.vae import load_pretrained_vae
 from model.vocabulary import TrajectoryVocabulary
 from model.world_model import load_pretrained_scheduler_config
@@ -248,27 +246,6 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
     return a.shape == b.shape and bool(torch.equal(a.float(), b.float()))
 
 
-def materialize_buffers(model: WorldDrive, config: WorldDriveConfig) -> None:
-    """Compute the non-persistent buffers that a meta-device build leaves empty."""
-    h, w = config.planner_latent_size
-    planner_positions = planner_positions_authors if config.authors_positions else sincos_2d
-    query_positions = query_positions_authors if config.authors_positions else sincos_2d
-    model.planner.visual_positions = planner_positions(config.planner_dim, h // PATCH_SIZE, w // PATCH_SIZE)
-    model.rewarder.query_positions = query_positions(config.planner_dim, *config.world_model_latent_size)
-    for module in model.modules():
-        embedding = getattr(module, "pos_embedding", None)
-        if isinstance(module, CogVideoXPatchEmbed) and embedding is not None and embedding.is_meta:
-            module.pos_embedding = module._get_positional_embeddings(
-                module.sample_height,
-                module.sample_width,
-                module.sample_frames,
-                device=torch.device("cpu"),
-            )
-    left = [name for name, buffer in model.named_buffers() if buffer.is_meta]
-    if left:
-        raise ConversionError(f"buffers left unmaterialised after conversion: {left}")
-
-
 def convert_authors(
     files: AuthorsFiles,
     out: str | Path,
@@ -379,7 +356,7 @@ def convert_authors(
     for key, tensor in vae.state_dict().items():
         state[f"vae.vae.{key}"] = tensor
     model.load_state_dict(state, strict=True, assign=True)
-    materialize_buffers(model, config)
+    model.compute_constant_buffers()
     model.eval()
 
     root = write_checkpoint(Path(out), config, model.state_dict(), vocabulary, name=Path(out).name)
