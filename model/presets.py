@@ -22,7 +22,10 @@ from typing import Any
 
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES
 
-PRESET_NAMES = ("paper", "cpu", "paper-mini")
+# ``paper-mini``: the paper's topology at tiny widths for the training tests; ``paper-tiny``: the same
+# at the widths the authors'-code parity fixtures are written at.
+PRESET_NAMES = ("paper", "cpu", "paper-mini", "paper-tiny")
+CANDIDATE_ENCODERS = ("planner", "simulation")
 LATENT_CHANNELS = 16  # CogVideoX latent width, both presets
 SPATIAL_COMPRESSION = 8
 TEMPORAL_COMPRESSION = 4
@@ -97,6 +100,34 @@ class WorldDriveConfig:
     # ``paper``, on for ``cpu``; a checkpoint's config.json decides (older ones lack the key: off).
     dit_trajectory_adaln: bool = False
     scheduler: dict[str, Any] = field(default_factory=lambda: dict(COGVIDEOX_SCHEDULER))
+    # Score-head hidden widths (Linear d -> hidden -> out). The authors derive them from d
+    # (``worlddrive_planner.py``: imitation d/8, offset d/4, simulation 128; ``worlddrive_refiner.py``:
+    # reward d/4); these defaults are the cpu preset's.
+    imitation_head_hidden: int = 64
+    offset_head_hidden: int = 128
+    sim_head_hidden: int = 128
+    reward_head_hidden: int = 128
+    # Parity with the authors' code (docs/model.md, "Parity with the authors' code"); every switch
+    # defaults to the cpu preset's behaviour, so checkpoints whose config lacks a key load as before.
+    # The authors' sin-cos layouts: diffusers ``get_3d_sincos_pos_embed`` over the planner's visual
+    # tokens, ``get_2d_sincos_pos_embed`` (base-size rescaled) over the rewarder's queries.
+    authors_positions: bool = False
+    # The planner's visual projector with timm ``Mlp`` dropout placement (after GELU and after fc2).
+    projector_dropout_timm: bool = False
+    # 3D RoPE (``image_rotary_emb``) in every TA-DiT block, beside the sin-cos absolute positions.
+    dit_rotary: bool = False
+    # The history clip [4 zeros; 4 frames] VAE-encoded as one 8-frame chunk (the authors) instead of two
+    # 4-frame causal chunks with a cached zero chunk.
+    history_single_chunk: bool = False
+    # A second TA-DiT (with its own adapter and trajectory encoder) at world_model_image_size for
+    # /simulate and the rewarder's targets; the first one is then the planner-size representation model.
+    simulation_world_model: bool = False
+    # Whose trajectory encoder embeds the rewarder's candidates: the planner's copy, or the simulation
+    # world model's (the authors' evaluation, ``trajencoder_wm`` in ``worlddrive_agent.py``).
+    rewarder_candidate_encoder: str = "planner"
+    # How a trajectory picks the K anchors of its world-model tokens (model.vocabulary.nearest_anchors):
+    # "l2" (the 24-d distance used everywhere else) or "xy_path" (the authors' agent at inference).
+    token_anchor_metric: str = "l2"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESET_NAMES:
@@ -114,6 +145,12 @@ class WorldDriveConfig:
             raise ValueError("trajectory_dim must equal planner_dim (candidate tokens feed the rewarder)")
         if not 1 <= self.topk <= 16:
             raise ValueError("topk must be within 1..16")
+        if self.token_anchor_metric not in ("l2", "xy_path"):
+            raise ValueError("token_anchor_metric must be 'l2' or 'xy_path'")
+        if self.rewarder_candidate_encoder not in CANDIDATE_ENCODERS:
+            raise ValueError(f"rewarder_candidate_encoder must be one of {list(CANDIDATE_ENCODERS)}")
+        if self.rewarder_candidate_encoder == "simulation" and not self.simulation_world_model:
+            raise ValueError("rewarder_candidate_encoder 'simulation' needs simulation_world_model")
 
     # Derived sizes, defined once here.
     @property
@@ -188,6 +225,17 @@ def paper_config() -> WorldDriveConfig:
         trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=1024, dropout=0.0),
         default_simulation_steps=50,
         max_plan_batch=8,
+        imitation_head_hidden=64,
+        offset_head_hidden=128,
+        sim_head_hidden=128,
+        reward_head_hidden=128,
+        authors_positions=True,
+        projector_dropout_timm=True,
+        dit_rotary=True,
+        history_single_chunk=True,
+        simulation_world_model=True,
+        rewarder_candidate_encoder="simulation",
+        token_anchor_metric="xy_path",
     )
 
 
@@ -224,12 +272,14 @@ def cpu_config() -> WorldDriveConfig:
 def paper_mini_config() -> WorldDriveConfig:
     """The paper's topology at tiny widths (a test configuration, seconds per training phase on a CPU).
 
-    As ``paper``: the planner sees twice the world model's image size (64x128 against 32x64, so the
-    planner gets 8x16 latents and the rewarder's M = 4 x 8 future queries), an 8-layer planner decoder
-    and 4-layer rewarder decoders, a 4-block VAE, K = 5, 256 anchors, the trajectory only as tokens
-    (no adaLN path). Widths are the smallest that keep every stage.
+    ``paper`` with every authors'-parity switch (3D RoPE, the simulation TA-DiT beside the
+    representation one, the single-chunk history encode, their position layouts): the planner sees
+    twice the world model's image size (64x128 against 32x64, so the planner gets 8x16 latents and the
+    rewarder's M = 4 x 8 future queries), an 8-layer planner decoder and 4-layer rewarder decoders, a
+    4-block VAE, K = 5, 256 anchors. Widths are the smallest that keep every stage.
     """
-    return WorldDriveConfig(
+    return dataclasses.replace(
+        paper_config(),
         preset="paper-mini",
         planner_image_size=(64, 128),
         world_model_image_size=(32, 64),
@@ -250,8 +300,42 @@ def paper_mini_config() -> WorldDriveConfig:
         planner_decoder=DecoderConfig(layers=8, heads=2, ffn=64, dropout=0.3),
         scene_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.3),
         trajectory_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.0),
+        imitation_head_hidden=4,
+        offset_head_hidden=8,
+        sim_head_hidden=8,
+        reward_head_hidden=8,
         default_simulation_steps=4,
         max_plan_batch=4,
+    )
+
+
+def paper_tiny_config() -> WorldDriveConfig:
+    """The paper's topology and every authors'-parity switch at test widths: the shapes at which
+    ``tools/parity/make_authors_fixtures.py`` runs the authors' code (the widths their code derives
+    from d follow it: head hiddens d/8 and d/4, trajectory hidden 2d, rewarder FFN 2d)."""
+    return dataclasses.replace(
+        paper_config(),
+        preset="paper-tiny",
+        planner_image_size=(64, 128),
+        world_model_image_size=(32, 64),
+        vae_block_out_channels=(4, 4, 8, 8),
+        vae_layers_per_block=1,
+        vae_norm_num_groups=4,
+        num_anchors=16,
+        trajectory_hidden=64,
+        trajectory_dim=32,
+        dit_layers=2,
+        dit_heads=2,
+        dit_head_dim=16,
+        dit_time_embed_dim=32,
+        planner_dim=32,
+        planner_decoder=DecoderConfig(layers=2, heads=4, ffn=64, dropout=0.3),
+        scene_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.3),
+        trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.0),
+        imitation_head_hidden=4,
+        offset_head_hidden=8,
+        reward_head_hidden=8,
+        default_simulation_steps=2,
     )
 
 
@@ -263,4 +347,6 @@ def get_config(preset: str) -> WorldDriveConfig:
         return cpu_config()
     if preset == "paper-mini":
         return paper_mini_config()
+    if preset == "paper-tiny":
+        return paper_tiny_config()
     raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")

@@ -11,7 +11,10 @@ Sub-modules, for the training phases of the curriculum:
 
 One trajectory encoder per role: the world model conditions on its own ``trajectory_encoder``; the
 planner's queries and the rewarder's candidate tokens e_k use the planner's frozen copy (equal to
-the world model's at inheritance). The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
+the world model's at inheritance). With ``simulation_world_model`` (the ``paper`` preset) a second
+TA-DiT, ``simulation`` (own adapter and trajectory encoder, at the world-model size), simulates and
+makes the rewarder's targets, and ``rewarder_candidate_encoder`` may point e_k at its encoder.
+The authors' ``navsim/agents/worlddrive/worlddrive_agent.py``
 is inconsistent here: its rewarder embeds candidates with the planner's trajectory encoder
 (``trajencoder``) in training but with the low-resolution world model's (``trajencoder_wm``) at
 evaluation.
@@ -31,14 +34,16 @@ from typing import Protocol
 import cv2
 import numpy as np
 import torch
+from diffusers.models.embeddings import CogVideoXPatchEmbed
 from torch import nn
 
 from model import cogvideox
 from model.adapter import VisualAdapter
 from model.checkpoint import matched_state, read_checkpoint, write_checkpoint
+from model.layers import planner_positions_authors, query_positions_authors, sincos_2d
 from model.plan_graphs import PlanGraphs
 from model.planner import MultiModalPlanner, PlannerOutput, select_top_k
-from model.presets import WorldDriveConfig, get_config
+from model.presets import PATCH_SIZE, WorldDriveConfig, get_config
 from model.rewarder import FutureAwareRewarder
 from model.trajectory_encoder import TrajectoryEncoder
 from model.types import EGO_STATUS_DIM, NUM_HISTORY_FRAMES, NUM_POSES, InvalidInputError
@@ -51,6 +56,23 @@ from model.world_model import (
 )
 
 MAX_TOP_K = 16
+
+
+class SimulationWorldModel(nn.Module):
+    """The second TA-DiT, at ``world_model_image_size``, with its own visual adapter and trajectory
+    encoder (``simulation_world_model``): it generates /simulate's futures and the rewarder's L_align
+    targets, while the first TA-DiT is the planner-size representation model the planner inherits from.
+
+    The authors' two TA-DWMs: the 512x1024 one behind the planner and the 256x512 one that stage 2
+    loads as ``trajworldmodel`` with ``adapters_wm`` and ``trajencoder_wm``
+    (``navsim/agents/worlddrive/worlddrive_agent.py``, ``initialize``).
+    """
+
+    def __init__(self, config: WorldDriveConfig) -> None:
+        super().__init__()
+        self.adapter = VisualAdapter(config.adapter_hidden)
+        self.trajectory_encoder = TrajectoryEncoder(config.trajectory_hidden, config.trajectory_dim)
+        self.world_model = TrajectoryAwareDiT(config)
 
 
 def default_precision(preset: str, device: torch.device) -> tuple[bool, bool]:
@@ -145,6 +167,9 @@ class WorldDrive(nn.Module):
         )
         # 4. Rewarder.
         self.rewarder = FutureAwareRewarder(config)
+        # 5. The simulation world model (a second TA-DiT), where the config has one.
+        self.simulation = SimulationWorldModel(config) if config.simulation_world_model else None
+        self.vae.single_chunk_history = config.history_single_chunk
         self.vae_bf16 = False  # runtime precision knobs, see set_autocast
         self.network_bf16 = False
         self.plan_graphs: PlanGraphs | None = None  # TorchScript graphs of plan(), see trace_plan
@@ -192,6 +217,8 @@ class WorldDrive(nn.Module):
                 vae = CogVideoXVAE(cogvideox.load_vae(cogvideox_path, config))
                 world_model = TrajectoryAwareDiT(config, cogvideox.load_transformer(cogvideox_path, config))
                 model = cls(config, vocabulary, vae=vae, world_model=world_model)
+                if model.simulation is not None:  # both TA-DiTs start from CogVideoX-2B
+                    model.simulation.world_model.load_state_dict(world_model.state_dict())
             elif device.type == "meta":
                 with torch.device("meta"):
                     model = cls(config, vocabulary)
@@ -215,8 +242,10 @@ class WorldDrive(nn.Module):
         strictly: a preset other than ``preset``, or a missing, extra or mis-shaped tensor, is a
         ``CheckpointError`` naming it."""
         files = read_checkpoint(path, expected_preset=preset)
-        model = cls(files.config, files.vocabulary)
-        model.load_state_dict(matched_state(files, model.state_dict()), strict=True)
+        with torch.device("meta"):  # shapes only: the weights come from the file (no random init)
+            model = cls(files.config, files.vocabulary)
+        model.load_state_dict(matched_state(files, model.state_dict()), strict=True, assign=True)
+        model.compute_constant_buffers()
         model.release = files.release
         model.planner.clear_query_cache()
         model.rewarder.clear_query_cache()
@@ -224,6 +253,31 @@ class WorldDrive(nn.Module):
         model.to(device)
         model.set_autocast(*default_precision(files.config.preset, torch.device(device)))
         return model
+
+    def compute_constant_buffers(self) -> None:
+        """(Re)compute the non-persistent buffers (sin-cos positions) on the CPU: a model built on the
+        meta device and loaded with ``assign=True`` has no values for them."""
+        config = self.config
+        h, w = config.planner_latent_size
+        planner_positions = planner_positions_authors if config.authors_positions else sincos_2d
+        query_positions = query_positions_authors if config.authors_positions else sincos_2d
+        self.planner.visual_positions = planner_positions(
+            config.planner_dim, h // PATCH_SIZE, w // PATCH_SIZE
+        )
+        self.rewarder.query_positions = query_positions(config.planner_dim, *config.world_model_latent_size)
+        for module in self.modules():
+            embedding = getattr(module, "pos_embedding", None)
+            if isinstance(module, CogVideoXPatchEmbed) and embedding is not None and embedding.is_meta:
+                module.pos_embedding = module._get_positional_embeddings(
+                    module.sample_height,
+                    module.sample_width,
+                    module.sample_frames,
+                    device=torch.device("cpu"),
+                )
+        left = [name for name, tensor in self.state_dict(keep_vars=True).items() if tensor.is_meta]
+        left += [name for name, buffer in self.named_buffers() if buffer.is_meta]
+        if left:
+            raise RuntimeError(f"tensors without values after loading: {sorted(set(left))}")
 
     def save_pretrained(self, path: str | Path, *, version: str | None = None) -> None:
         """Write config.json (with a release record: name, ``version``, source commit, date),
@@ -295,6 +349,8 @@ class WorldDrive(nn.Module):
         if self.config.dit_trajectory_adaln:
             return
         add_trajectory_embedding(self.world_model.transformer, self.config.trajectory_dim)
+        if self.simulation is not None:
+            add_trajectory_embedding(self.simulation.world_model.transformer, self.config.trajectory_dim)
         self.config = dataclasses.replace(self.config, dit_trajectory_adaln=True)
 
     # ----------------------------------------------------------------------------- properties
@@ -306,6 +362,21 @@ class WorldDrive(nn.Module):
     def anchors(self) -> torch.Tensor:
         """(N, 8, 3) vocabulary anchors on the model's device."""
         return self.planner.anchors
+
+    @property
+    def simulation_parts(self) -> tuple[VisualAdapter, TrajectoryEncoder, TrajectoryAwareDiT]:
+        """The adapter, trajectory encoder and TA-DiT that simulate (and make the rewarder's targets):
+        the simulation world model's where the config has one, else the one world model's."""
+        if self.simulation is not None:
+            return self.simulation.adapter, self.simulation.trajectory_encoder, self.simulation.world_model
+        return self.adapter, self.trajectory_encoder, self.world_model
+
+    @property
+    def candidate_encoder(self) -> TrajectoryEncoder:
+        """The trajectory encoder that embeds the rewarder's candidates (``rewarder_candidate_encoder``)."""
+        if self.config.rewarder_candidate_encoder == "simulation" and self.simulation is not None:
+            return self.simulation.trajectory_encoder
+        return self.planner.trajectory_encoder
 
     @property
     def planner_image_size(self) -> tuple[int, int]:
@@ -374,11 +445,12 @@ class WorldDrive(nn.Module):
         return frames.to(self.device, torch.float32)
 
     # ----------------------------------------------------------------------------- plan
-    def encode_history(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8)."""
+    def encode_history(self, frames: torch.Tensor, adapter: VisualAdapter | None = None) -> torch.Tensor:
+        """(B, 4, 3, H, W) -> adapted history latents (B, 2, 16, H/8, W/8); ``adapter`` defaults to the
+        planner's."""
         latents = self.vae.encode_history(frames)
         with self._autocast():
-            return self.adapter(latents).float()
+            return (self.adapter if adapter is None else adapter)(latents).float()
 
     @torch.inference_mode()
     def plan(self, frames: torch.Tensor, ego_status: torch.Tensor, k: int | Sequence[int] = 5) -> PlanOutput:
@@ -466,13 +538,15 @@ class WorldDrive(nn.Module):
     ) -> torch.Tensor:
         """Rewards (B, K) from the planner's visual tokens (B, T, d) and candidates (B, K, 8, 3), eagerly."""
         with self._autocast():
-            tokens = self.planner.trajectory_encoder.encode_candidates(anchors, offsets)
+            tokens = self.candidate_encoder.encode_candidates(anchors, offsets)
             return self.rewarder(visual_tokens, tokens).rewards
 
     # ----------------------------------------------------------------------------- simulate
     def trajectory_tokens(self, trajectories: torch.Tensor) -> torch.Tensor:
-        """(B, 8, 3) trajectories -> (B, K, D) world-model tokens (K nearest anchors + offsets)."""
-        return self.trajectory_encoder(trajectories.float(), self.anchors, self.config.topk)
+        """(B, 8, 3) trajectories -> (B, K, D) tokens for the simulating world model (K nearest anchors
+        + offsets, through that model's trajectory encoder)."""
+        encoder = self.simulation_parts[1]
+        return encoder(trajectories.float(), self.anchors, self.config.topk, self.config.token_anchor_metric)
 
     @torch.inference_mode()
     def generate_latents(
@@ -490,15 +564,14 @@ class WorldDrive(nn.Module):
         rounding only, at most one uint8 level after decoding) and row by row under bf16 autocast, whose
         kernels round differently at other batch sizes.
         """
+        adapter, _, world_model = self.simulation_parts
         if self.vae.autocast_bf16:
-            adapted = torch.cat([self.encode_history(row[None]) for row in frames])
+            adapted = torch.cat([self.encode_history(row[None], adapter) for row in frames])
         else:
-            adapted = self.encode_history(frames)
+            adapted = self.encode_history(frames, adapter)
         with self._autocast():
             tokens = self.trajectory_tokens(trajectories)
-            return self.world_model.generate(
-                adapted, tokens, steps, seed=seed, sampler=sampler, on_step=on_step
-            )
+            return world_model.generate(adapted, tokens, steps, seed=seed, sampler=sampler, on_step=on_step)
 
     @torch.inference_mode()
     def simulate(
@@ -553,7 +626,8 @@ class WorldDrive(nn.Module):
         ``navsim/agents/worlddrive/worlddrive_agent.py``).
         """
         batch, num_candidates = candidates.shape[:2]
-        adapted = self.encode_history(low_frames.to(self.device))
+        adapter, _, world_model = self.simulation_parts
+        adapted = self.encode_history(low_frames.to(self.device), adapter)
         adapted = adapted.repeat_interleave(num_candidates, dim=0)
         seeds = [int(seed)] * batch if isinstance(seed, int) else list(seed)
         row_seeds = [s for s in seeds for _ in range(num_candidates)]
@@ -561,8 +635,8 @@ class WorldDrive(nn.Module):
             tokens = self.trajectory_tokens(
                 candidates.reshape(batch * num_candidates, NUM_POSES, 3).to(self.device)
             )
-            future = self.world_model.generate(adapted, tokens, steps=1, seed=row_seeds)
+            future = world_model.generate(adapted, tokens, steps=1, seed=row_seeds)
         return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
-__all__ = ["PlanOutput", "PlanStages", "WorldDrive", "default_precision", "fast_bf16"]
+__all__ = ["PlanOutput", "PlanStages", "SimulationWorldModel", "WorldDrive", "default_precision", "fast_bf16"]
