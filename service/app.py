@@ -6,8 +6,9 @@ What it assembles:
   reverse after it: :class:`service.plan.service.PlanService` (loads the model, warms up, runs the
   ``/plan`` micro-batcher) and :class:`service.simulate.SimulationJobs` (the ``/simulate`` job queue
   and its embedded worker); ``/readyz`` reports both;
-* one router per resource (``service.routes``): plan, simulate, health (probes, metrics, info) and
-  web (the browser page); handlers get the components through ``service.deps``;
+* one router per resource (``service.routes``): plan, streams (per-vehicle frame histories,
+  ``service.streams``), simulate, health (probes, metrics, info) and web (the browser page); handlers
+  get the components through ``service.deps``;
 * the error handlers (``service.errors``: one JSON error format for every path), the body-size limit,
   the optional API keys and the tenants they name (``service.auth``, ``service.tenants``; every route
   but the probes and the page's files), the per-tenant limits (``service.quotas``), the access log
@@ -39,10 +40,11 @@ from service.plan.metrics import PlanMetrics
 from service.plan.service import PlanService
 from service.quotas import PLAN_RATE, SIMULATE_RATE, RateLimiter, TenantLimits
 from service.request_ids import add_request_ids
-from service.routes import health, plan, simulate, web
+from service.routes import health, plan, simulate, streams, web
 from service.schemas.errors import DESCRIPTIONS
 from service.schemas.simulate import document_max_steps
 from service.simulate import SimulationJobs
+from service.streams import StreamService
 from service.tenants import DEFAULT_NAME_KEY, KeySource
 from worlddrive.settings import Settings
 
@@ -83,6 +85,7 @@ def create_app(settings: Settings | None = None, *, model: WorldDrive | None = N
     app.state.metrics_registry = registry
     app.state.plan_service = plan_service
     app.state.simulation = simulation
+    app.state.streams = StreamService(settings, registry)
     app.state.keys = keys
     app.state.tenant_limits = TenantLimits(
         registry,
@@ -90,7 +93,7 @@ def create_app(settings: Settings | None = None, *, model: WorldDrive | None = N
         simulate=RateLimiter(SIMULATE_RATE, settings.tenant_simulate_rate, settings.tenant_simulate_burst),
         max_queued_jobs=settings.tenant_max_queued_jobs,
     )
-    routers = (health.router, plan.router, simulate.router, web.router)
+    routers = (health.router, plan.router, streams.router, simulate.router, web.router)
     for router in routers:
         app.include_router(router)
     install_error_handlers(app, MethodTable([*app.routes, *(r for router in routers for r in router.routes)]))
@@ -122,7 +125,8 @@ def _openapi(app: FastAPI, settings: Settings, api_keys: bool) -> dict[str, Any]
     schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     models: list[tuple[type[BaseModel], JsonSchemaMode]] = [
-        (model, "validation") for model in (*plan.REQUEST_MODELS, *simulate.REQUEST_MODELS)
+        (model, "validation")
+        for model in (*plan.REQUEST_MODELS, *streams.REQUEST_MODELS, *simulate.REQUEST_MODELS)
     ]
     _, definitions = models_json_schema(models, ref_template=COMPONENT_REF)
     components.update(definitions.get("$defs", {}))

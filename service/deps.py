@@ -16,6 +16,7 @@ from service.lifecycle import Components
 from service.plan.service import PlanService
 from service.quotas import TenantLimits
 from service.simulate.component import SimulationJobs
+from service.streams import StreamService
 from service.tenants import ANONYMOUS_TENANT, Tenant
 from worlddrive.settings import Settings
 
@@ -26,6 +27,10 @@ def get_settings(request: Request) -> Settings:
 
 def get_plan_service(request: Request) -> PlanService:
     return request.app.state.plan_service
+
+
+def get_stream_service(request: Request) -> StreamService:
+    return request.app.state.streams
 
 
 def get_simulation_jobs(request: Request) -> SimulationJobs:
@@ -63,6 +68,7 @@ def limit_simulate_rate(request: Request) -> None:
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 PlanServiceDep = Annotated[PlanService, Depends(get_plan_service)]
+StreamServiceDep = Annotated[StreamService, Depends(get_stream_service)]
 SimulationJobsDep = Annotated[SimulationJobs, Depends(get_simulation_jobs)]
 ComponentsDep = Annotated[Components, Depends(get_components)]
 MetricsRegistryDep = Annotated[CollectorRegistry, Depends(get_metrics_registry)]

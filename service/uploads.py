@@ -49,12 +49,17 @@ def check_count(blobs: Sequence[object], field: str, expected: int) -> None:
 
 
 def decode_image(
-    data: bytes, field: str, max_pixels: int, min_size: tuple[int, int] | None = None
+    data: bytes,
+    field: str,
+    max_pixels: int,
+    min_size: tuple[int, int] | None = None,
+    expected_size: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Decode one JPEG or PNG into an RGB uint8 (H, W, 3) array, or raise a 422 naming ``field``.
 
     ``min_size`` (H, W): a large JPEG may be decoded at a reduced scale (JPEG draft mode) that stays at
-    least this big, which is much faster when the caller resizes down anyway.
+    least this big, which is much faster when the caller resizes down anyway. ``expected_size``
+    (H, W): the image must be exactly this big (checked on its header, before decoding).
     """
     if not data:
         raise invalid_input(field, "empty file")
@@ -67,6 +72,9 @@ def decode_image(
             width, height = image.size
             if width < 1 or height < 1 or width * height > max_pixels:
                 raise invalid_input(field, f"{width}x{height} pixels is outside 1..{max_pixels} pixels")
+            if expected_size is not None and (height, width) != expected_size:
+                want = f"{expected_size[1]}x{expected_size[0]}"
+                raise invalid_input(field, f"the image is {width}x{height} (width x height); expected {want}")
             if min_size is not None and image.format == "JPEG":
                 image.draft("RGB", (min_size[1], min_size[0]))
             image.load()

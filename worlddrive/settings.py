@@ -135,6 +135,43 @@ class Settings(BaseSettings):
         "own thread decodes the rest (Pillow releases the GIL): less latency when a core is idle",
     )
 
+    # --- per-vehicle streams (service/streams) ---
+    stream_ttl_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="a stream unused this long expires (every tick or read refreshes it); its id then "
+        "answers 404",
+    )
+    stream_max_streams: int = Field(
+        default=1024,
+        ge=1,
+        description="live streams this process holds; a new one beyond it evicts the least recently used",
+    )
+    stream_max_bytes: int = Field(
+        default=256 * 1024 * 1024,
+        ge=1024,
+        description="bytes of decoded frames all streams together hold; a tick beyond it evicts the least "
+        "recently used streams",
+    )
+    stream_max_frames: int = Field(
+        default=32,
+        ge=4,
+        description="frames one stream keeps (at the model's resolution); frames older than t - 1.5 s "
+        "are dropped anyway, so this only bounds clients that tick faster than the history needs",
+    )
+    stream_max_stream_bytes: int = Field(
+        default=2 * 1024 * 1024,
+        ge=1024,
+        description="bytes of decoded frames one stream keeps; the oldest frames go first",
+    )
+    stream_timestamp_tolerance_s: float = Field(
+        default=0.1,
+        gt=0,
+        lt=0.25,
+        description="how far a held frame's timestamp may be from the one the model wants (t - 1.5, "
+        "-1.0, -0.5 s) and still be used for it",
+    )
+
     # --- security and shutdown ---
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
         default=(),

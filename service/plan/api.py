@@ -30,7 +30,7 @@ from model.worlddrive import PlanOutput, WorldDrive
 from service.plan.batcher import BatchStats
 from service.render import render_candidates
 from service.schemas.plan import MAX_K, SUB_SCORE_NAMES, PlanResponse
-from service.uploads import decode_frames, resize_frames
+from service.uploads import decode_frames, decode_image, resize_frames
 
 
 @dataclass(frozen=True)
@@ -115,6 +115,17 @@ class PlanAPI:
             upload.frames, "frames", self.max_image_pixels, self.image_size, self._decode_helper
         )
         return self._input(images, upload.ego_status, upload.k)
+
+    def decode_frame(self, blob: bytes, field: str, expected_size: tuple[int, int] | None) -> np.ndarray:
+        """One frame (a stream's tick) decoded and resized to the model's resolution, exactly as each
+        of ``decode_request``'s four; ``expected_size`` (H, W): the size it must have as uploaded."""
+        image = decode_image(blob, field, self.max_image_pixels, self.image_size, expected_size)
+        return resize_frames([image], self.image_size)[0]
+
+    def input_from_frames(self, frames: Sequence[np.ndarray], ego_status: EgoStatus, k: int) -> PlanInput:
+        """A request from four frames already at the model's resolution (a stream's window)."""
+        frames_t = self.model.prepare_frames(list(frames), self.image_size)
+        return PlanInput(frames_t, ego_status.to_vector(), k, frames[-1])
 
     def _input(self, images: Sequence[np.ndarray], ego_status: EgoStatus, k: int) -> PlanInput:
         resized = resize_frames(images, self.image_size)
