@@ -1,14 +1,15 @@
-"""The tools' sub-commands: ``worlddrive bench model|parity|plan|simulate|simulate-faults``, ``loadtest``."""
+"""The tools' sub-commands: ``worlddrive bench model|parity|plan|simulate|simulate-faults|stream-history``,
+``loadtest``."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from tools.bench import faults, model, parity, plan, simulate
+from tools.bench import faults, model, parity, plan, simulate, streams
 from tools.loadtest import cli as loadtest_cli
 
 
 def register(cli: Any) -> None:
     """Add every tool's commands to the ``worlddrive`` command line."""
-    for module in (model, parity, plan, simulate, faults, loadtest_cli):
+    for module in (model, parity, plan, simulate, faults, streams, loadtest_cli):
         module.register(cli)

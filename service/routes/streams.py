@@ -103,6 +103,12 @@ _CREATE_BODY = {
     }
 }
 
+# What a client (and a stateful fuzzer) does with a new stream's id.
+_LINKS = {
+    name: {"operationId": operation, "parameters": {"stream_id": "$response.body#/id"}}
+    for name, operation in (("tick", "stream_plan"), ("read", "get_stream"), ("end", "delete_stream"))
+}
+
 
 # ----------------------------------------------------------------------------- conversions
 def _public(info: StreamInfo) -> StreamPublic:
@@ -178,8 +184,9 @@ async def read_tick(request: Request, kind: str) -> tuple[bytes, StreamTickField
         "recently used streams are evicted."
     ),
     response_model=StreamPublic,
-    responses=error_responses(400, 401, 409, 413, 415, 422),
+    responses={201: {"links": _LINKS}, **error_responses(400, 401, 409, 413, 415, 422)},
     openapi_extra=_CREATE_BODY,
+    operation_id="create_stream",
 )
 async def create_stream(
     request: Request,
@@ -218,6 +225,7 @@ async def create_stream(
     summary="A stream's state (frames held, ticks, expiry)",
     response_model=StreamPublic,
     responses=error_responses(401, 404),
+    operation_id="get_stream",
 )
 async def get_stream(stream_id: str, streams: StreamServiceDep, tenant: TenantDep) -> StreamPublic:
     try:
@@ -232,6 +240,7 @@ async def get_stream(stream_id: str, streams: StreamServiceDep, tenant: TenantDe
     summary="End a stream (its frames are dropped)",
     response_class=Response,
     responses=error_responses(401, 404),
+    operation_id="delete_stream",
 )
 async def delete_stream(stream_id: str, streams: StreamServiceDep, tenant: TenantDep) -> Response:
     try:
@@ -259,6 +268,7 @@ async def delete_stream(stream_id: str, streams: StreamServiceDep, tenant: Tenan
     responses=error_responses(400, 401, 404, 409, 413, 415, 422, 429, 499, 503),
     dependencies=[Depends(limit_plan_rate)],  # the tenant's /plan rate: a tick is a plan request
     openapi_extra=_TICK_BODY,
+    operation_id="stream_plan",
 )
 async def stream_plan(
     request: Request,

@@ -32,6 +32,14 @@ RULES_A_SCHEMA_CANNOT_STATE: dict[tuple[str, str], dict[str, str]] = {
         "Idempotency-Key": "was already used",  # the key names an earlier job with another body
         "webhook": "webhooks are off",  # a setting: no host is allowed (WORLDDRIVE_WEBHOOK_HOSTS)
     },
+    ("POST", "/streams"): {
+        "id": "header differ",  # the body's id and the X-Stream-Id header: two fields together
+        "width": "pixels a frame may have",  # width x height over WORLDDRIVE_MAX_IMAGE_PIXELS
+    },
+    ("POST", "/streams/{stream_id}/plan"): {
+        "timestamp": "is not after",  # the stream's previous tick: state
+        "frame": "(width x height); expected",  # the size the stream was opened for: state
+    },
     ("POST", "/web/render/camera.png"): {
         "rewards": "rewards for",  # one reward per candidate
         "selected": "below the number of candidates",
