@@ -19,6 +19,7 @@ SLOW_MODULES = {
     "service/test_openapi_fuzz.py": "schemathesis against live servers",
     "service/test_simulate_worker.py": "embedded worker processes on SQLite and Redis",
     "tools/test_bench_plan.py": "bench plan against a live server",
+    "tools/loadtest/test_drive.py": "a fleet of vehicle processes against a live server",
     "training/test_curriculum.py": "every training phase for a few steps",
     "training/test_distributed.py": "torchrun with two gloo processes",
     "worker/test_model_worker.py": "worker processes running the model",

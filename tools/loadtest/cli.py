@@ -5,6 +5,8 @@ One level (``--plan-rate``/``--simulate-rate``) or a sweep over /plan rates (``-
 benchmark's scenes; arrivals, timing and job following are ``tools.loadtest.loadgen``'s. Prints
 Markdown tables and warns when the generator itself sent late; ``--out DIR`` writes
 ``DIR/loadtest.json`` (every number) and ``DIR/loadtest.png`` (latency vs offered load).
+``--vehicles N`` is the fleet mode instead: N simulated vehicles driving closed-loop episodes over
+HTTP at ``--hz`` (``tools.loadtest.drive``, also ``worlddrive drive``).
 """
 
 from __future__ import annotations
@@ -66,6 +68,25 @@ def register(cli: Any) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="directory for loadtest.json and loadtest.png")
     parser.add_argument("--note", default="", help="free text stored in the report (machine, load, ...)")
+    fleet = parser.add_argument_group(
+        "fleet mode",
+        "--vehicles N: N closed-loop vehicles instead of arrivals (as `worlddrive drive`); "
+        "--duration is then each episode's length, --out DIR gets drive.json",
+    )
+    fleet.add_argument("--vehicles", type=int, help="fleet mode: vehicles driving at once")
+    from tools.loadtest.drive import add_fleet_arguments
+
+    add_fleet_arguments(fleet, duration_flag=False)
+
+
+def _run_fleet(args: argparse.Namespace) -> int:
+    """``--vehicles``: the fleet of ``worlddrive drive`` (tools.loadtest.drive)."""
+    from tools.loadtest.drive import config_from, drive_and_report
+
+    if args.vehicles < 1 or args.episodes < 1 or args.hz <= 0 or args.duration <= 0:
+        print("--vehicles and --episodes must be >= 1, --hz and --duration > 0", file=sys.stderr)
+        return 2
+    return drive_and_report(config_from(args, args.duration), args.out / "drive.json" if args.out else None)
 
 
 def run_loadtest(args: argparse.Namespace) -> int:
@@ -74,6 +95,8 @@ def run_loadtest(args: argparse.Namespace) -> int:
     from tools.loadtest.report import format_jobs_table, format_table, plot_sweep, write_json
     from tools.loadtest.workload import benchmark_workload
 
+    if args.vehicles is not None:
+        return _run_fleet(args)
     plan_rates = args.sweep or [args.plan_rate]
     if args.duration <= 0 or args.scenes < 1:
         print("--duration must be > 0 and --scenes >= 1", file=sys.stderr)
