@@ -17,6 +17,7 @@ SLOW_MODULES = {
     "web/test_browser.py": "headless Chromium against a live server",
     "web/test_readme.py": "the README's examples against a live server",
     "service/test_openapi_fuzz.py": "schemathesis against live servers",
+    "service/test_stream_routing.py": "nginx in front of two live servers",
     "service/test_simulate_worker.py": "embedded worker processes on SQLite and Redis",
     "tools/test_bench_plan.py": "bench plan against a live server",
     "tools/loadtest/test_drive.py": "a fleet of vehicle processes against a live server",

@@ -32,6 +32,7 @@ import http.client
 import json
 import math
 import multiprocessing as mp
+import os
 import resource
 import sys
 import time
@@ -168,6 +169,7 @@ class PolicyStats:
     streams_deleted: int = 0
     reopened: int = 0
     fallbacks: int = 0  # ticks answered by the previous plan
+    cpu_s: float = 0.0  # this process's CPU inside plan(): JPEG encoding, HTTP, JSON
 
 
 class HttpPolicy:
@@ -196,6 +198,13 @@ class HttpPolicy:
             self._open(f"veh{self.vehicle}-{episode.token}-{uuid.uuid4().hex[:6]}")
 
     def plan(self, observation: Any) -> np.ndarray:
+        began = time.process_time()
+        try:
+            return self._plan(observation)
+        finally:
+            self.stats.cpu_s += time.process_time() - began
+
+    def _plan(self, observation: Any) -> np.ndarray:
         ego = json.dumps(_ego_json(observation.ego_status))
         fields = (
             {"ego_status": ego} if self.config.k is None else {"ego_status": ego, "k": str(self.config.k)}
@@ -403,6 +412,7 @@ def summarise(config: DriveConfig, vehicles: list[dict[str, Any]], wall_s: float
         "wall_s": round(wall_s, 2),
         "driving": aggregate([episode["metrics"] for episode in episodes]),
         "ticks": ticks,
+        "ticks_per_s": round(ticks / wall_s, 2) if wall_s > 0 else None,
         "missed_ticks": missed,
         "missed_tick_rate": round(missed / ticks, 4) if ticks else None,
         "latency_ms": _percentiles_ms(latencies),
@@ -427,6 +437,9 @@ def summarise(config: DriveConfig, vehicles: list[dict[str, Any]], wall_s: float
             "answers_with_timing": len(model_ms),
         },
         "client_cpu_ms_per_tick": round(1000 * cpu / ticks, 2) if ticks else None,
+        "client_http_cpu_ms_per_tick": round(1000 * sum(s["cpu_s"] for s in stats) / ticks, 2)
+        if ticks
+        else None,
         "client_cpu_cores": round(cpu / wall_s, 3) if wall_s > 0 else None,
         "per_vehicle": [
             {
@@ -451,7 +464,10 @@ def format_report(report: dict[str, Any]) -> str:
     latency, server, driving = report["latency_ms"], report["server_timing_ms"], report["driving"]
     quantiles = " / ".join(_fmt(latency[q]) for q in ("p50", "p90", "p99", "max"))
     split = " / ".join(_fmt(server[n]) for n in ("model", "server_total", "overhead"))
-    cpu = f"{_fmt(report['client_cpu_ms_per_tick'])} / {_fmt(report['client_cpu_cores'])}"
+    cpu = " / ".join(
+        _fmt(report[name])
+        for name in ("client_cpu_ms_per_tick", "client_http_cpu_ms_per_tick", "client_cpu_cores")
+    )
     rows = [
         ("mode", report["mode"]),
         ("vehicles x episodes", f"{report['vehicles']} x {report['config']['episodes']}"),
@@ -465,7 +481,7 @@ def format_report(report: dict[str, Any]) -> str:
         ("upload bytes per tick", _fmt(report["upload_bytes_per_tick"])),
         ("server model / total / overhead (ms)", split),
         ("server overhead, % of the model", _fmt(server["overhead_pct_of_model"])),
-        ("client CPU per tick (ms) / cores", cpu),
+        ("client CPU per tick, all / HTTP policy (ms) / cores", cpu),
         ("streams opened / deleted", f"{report['streams']['opened']} / {report['streams']['deleted']}"),
     ]
     lines = ["| | |", "|---|---|", *(f"| {name} | {value} |" for name, value in rows)]
@@ -537,7 +553,10 @@ def drive_and_report(config: DriveConfig, out: Path | None) -> int:
     from tools.loadtest.client import wait_ready
 
     wait_ready(config.url)
+    load_before = os.getloadavg()
     report = {"machine": cpu_info(), **run_fleet(config)}
+    # Timings on a shared machine mean little without how busy it was (1, 5, 15 min averages).
+    report["machine"]["load_average"] = {"before": load_before, "after": os.getloadavg()}
     print(flags_line(report["machine"]))
     print(format_report(report))
     text = json.dumps(report, indent=2)
