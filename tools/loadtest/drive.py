@@ -403,6 +403,8 @@ def summarise(config: DriveConfig, vehicles: list[dict[str, Any]], wall_s: float
     server = {name: [t for s in stats for t in s["server_ms"][name]] for name in SERVER_TIMINGS}
     model_ms, total_ms = server["model"], server["server_total"]
     overhead = [total - model for total, model in zip(total_ms, model_ms, strict=True)]
+    # The request's own handling: the overhead less the wait for a busy inference worker.
+    handling = [over - wait for over, wait in zip(overhead, server["queue_wait"], strict=True)]
     cpu = sum(v["cpu_s"] for v in vehicles)
     return {
         "config": {**asdict(config), "api_key": "***" if config.api_key else None},
@@ -432,6 +434,10 @@ def summarise(config: DriveConfig, vehicles: list[dict[str, Any]], wall_s: float
             **{name: _mean(values) for name, values in server.items()},
             "overhead": _mean(overhead),
             "overhead_pct_of_model": round(100 * float(np.mean(overhead)) / float(np.mean(model_ms)), 1)
+            if model_ms
+            else None,
+            "handling": _mean(handling),
+            "handling_pct_of_model": round(100 * float(np.mean(handling)) / float(np.mean(model_ms)), 1)
             if model_ms
             else None,
             "answers_with_timing": len(model_ms),
@@ -464,6 +470,7 @@ def format_report(report: dict[str, Any]) -> str:
     latency, server, driving = report["latency_ms"], report["server_timing_ms"], report["driving"]
     quantiles = " / ".join(_fmt(latency[q]) for q in ("p50", "p90", "p99", "max"))
     split = " / ".join(_fmt(server[n]) for n in ("model", "server_total", "overhead"))
+    overhead = f"{_fmt(server['overhead_pct_of_model'])} / {_fmt(server['handling_pct_of_model'])}"
     cpu = " / ".join(
         _fmt(report[name])
         for name in ("client_cpu_ms_per_tick", "client_http_cpu_ms_per_tick", "client_cpu_cores")
@@ -480,7 +487,7 @@ def format_report(report: dict[str, Any]) -> str:
         ("ticks on the previous plan", str(report["fallback_ticks"])),
         ("upload bytes per tick", _fmt(report["upload_bytes_per_tick"])),
         ("server model / total / overhead (ms)", split),
-        ("server overhead, % of the model", _fmt(server["overhead_pct_of_model"])),
+        ("server overhead, % of the model (all / without queue wait)", overhead),
         ("client CPU per tick, all / HTTP policy (ms) / cores", cpu),
         ("streams opened / deleted", f"{report['streams']['opened']} / {report['streams']['deleted']}"),
     ]
@@ -505,8 +512,17 @@ def add_fleet_arguments(parser: argparse.ArgumentParser, duration_flag: bool = T
     parser.add_argument("--split", default="test", help="procedural split of the routes")
     parser.add_argument("--route-seed", type=int, default=0, help="seed of the routes")
     parser.add_argument("--request-timeout", type=float, default=5.0, help="per request (s)")
+    parser.add_argument("--camera", type=_camera, default=(64, 128), help="rendered camera size HxW")
     if duration_flag:
         parser.add_argument("--duration", type=float, default=20.0, help="seconds per episode")
+
+
+def _camera(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 64x128, got {text!r}") from error
+    return height, width
 
 
 def register(cli: Any) -> None:
@@ -537,6 +553,7 @@ def config_from(args: argparse.Namespace, duration_s: float) -> DriveConfig:
         seed=args.route_seed,
         k=getattr(args, "k", None),
         timeout_s=args.request_timeout,
+        camera_size=args.camera,
     )
 
 
