@@ -58,3 +58,18 @@ def test_the_previous_plan_advances_by_one_tick_and_no_plan_stands() -> None:
     turning = np.array([[float(i + 1), 0.0, 0.1 * (i + 1)] for i in range(8)])
     ahead = advance(turning)
     assert ahead.shape == (8, 3) and np.isclose(ahead[0, 2], 0.1)  # headings relative to the first pose
+
+
+def test_drive_and_loadtest_fleet_mode_parse_to_the_same_fleet() -> None:
+    from tools.loadtest.drive import config_from
+    from worlddrive.cli import build_cli
+
+    parser = build_cli().parser
+    common = ["--url", "http://h:1", "--vehicles", "3", "--hz", "4", "--episodes", "2", "--stateless"]
+    drive = parser.parse_args(["drive", *common, "--duration", "7", "--camera", "32x64"])
+    fleet = parser.parse_args(["loadtest", *common, "--duration", "7", "--camera", "32x64"])
+    expected = DriveConfig(
+        url="http://h:1", vehicles=3, hz=4.0, episodes=2, duration_s=7.0, stateless=True, camera_size=(32, 64)
+    )
+    assert config_from(drive, drive.duration) == expected
+    assert config_from(fleet, fleet.duration) == DriveConfig(**{**expected.__dict__, "k": 5})  # loadtest's --k
