@@ -23,6 +23,7 @@ SLOW_MODULES = {
     "training/test_distributed.py": "torchrun with two gloo processes",
     "worker/test_model_worker.py": "worker processes running the model",
     "test_reproduce_script.py": "the whole training sequence at smoke scale",
+    "evaluation/test_closed_loop_cli.py": "closed-loop episodes in worker processes and through the CLI",
 }
 
 

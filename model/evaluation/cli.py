@@ -6,6 +6,7 @@
   (``model.evaluation.world_model``);
 - ``eval planner-heads``: where the planner's top-1 loses PDMS, head by head
   (``model.evaluation.planner_heads``);
+- ``eval closed-loop``: planners driving procedural routes (``model.evaluation.closed_loop``);
 - ``bench data``: the benchmark's own cost (generating, rendering, scoring).
 
 Heavy imports (torch, the model, the benchmark) happen inside the handlers, so building the command
@@ -137,6 +138,17 @@ def register(cli: CommandLine) -> None:
     heads.add_argument("--samples", type=_positive, default=300, help="samples of the split (default 300)")
     heads.add_argument("--split", choices=("train", "val", "test"), default="test")
     _add_report_arguments(heads)
+
+    closed = cli.add_command(
+        "closed-loop",
+        "drive procedural routes in closed loop (bicycle model + tracker, reactive traffic, signals, the "
+        "camera re-rendered each tick): WorldDrive and the baselines, a CLS-style driving score, an MP4",
+        _eval_closed_loop,
+        group="eval",
+    )
+    from model.evaluation.closed_loop.command import add_arguments as add_closed_loop_arguments
+
+    add_closed_loop_arguments(closed)
 
     bench = cli.add_command(
         "data",
@@ -587,6 +599,12 @@ def _eval_planner_heads(args: argparse.Namespace) -> int:
     title = f"Planner heads, {args.split} split, {report['samples']} samples ({args.checkpoint}; PDMS in %)"
     print(format_diagnosis(report, title))
     return 0
+
+
+def _eval_closed_loop(args: argparse.Namespace) -> int:
+    from model.evaluation.closed_loop.command import main
+
+    return main(args)
 
 
 def _write_json(report: dict[str, Any], path: str | None) -> None:

@@ -167,7 +167,8 @@ def test_missed_ticks_under_realtime_pacing() -> None:
     fast = run_episode(spec, _SlowPolicy(0.0), realtime_hz=20.0)
     assert fast.missed_ticks == 0
     # a missed first tick has no previous plan: the ego holds its speed and steering
-    assert slow.ego_states[4][4] == pytest.approx(spec.start_speed, abs=1e-9)
+    assert abs(slow.ego_states[4][4] - slow.ego_states[0][4]) < 0.3
+    assert slow.ego_states[4][3] == pytest.approx(slow.ego_states[0][3], abs=1e-3)
 
 
 def test_aggregate_counts_collisions_per_km() -> None:
@@ -192,3 +193,19 @@ def test_aggregate_counts_collisions_per_km() -> None:
     out = aggregate(rows)
     assert out["episodes"] == 2 and out["collisions_per_km"] == pytest.approx(2.0)
     assert out["command_following"] == 1.0
+
+
+def test_episode_mp4_decodes_with_one_frame_per_tick(tmp_path) -> None:
+    av = pytest.importorskip("av")
+    from model.evaluation.closed_loop.video import write_episode_video
+
+    spec = replace(_route("intersection_right"), duration_s=3.0)
+    result = run_episode(spec, RouteExpertPolicy(), record=True)
+    path = write_episode_video(spec, result, tmp_path / "episode.mp4", camera_size=(96, 192))
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+        assert stream.codec_context.name == "h264"
+    assert len(frames) == result.ticks == 6
+    assert frames[0].shape == (96, 192 + 96, 3)
+    assert frames[0].std() > 10  # a picture, not a blank frame

@@ -24,10 +24,37 @@ policy may declare ``needs_camera = False`` (no rendering) and ``privileged = Tr
 ``Observation.privileged``).
 """
 
-from model.evaluation.closed_loop.episode import EpisodeResult, closed_loop_routes, run_episode
-from model.evaluation.closed_loop.metrics import aggregate, driving_score
-from model.evaluation.closed_loop.policy import DrivingPolicy, Observation, WorldView
-from model.evaluation.closed_loop.routes import EpisodeSpec, make_route
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS = {
+    "DrivingPolicy": "policy",
+    "Observation": "policy",
+    "WorldView": "policy",
+    "EpisodeSpec": "routes",
+    "make_route": "routes",
+    "EpisodeResult": "episode",
+    "closed_loop_routes": "episode",
+    "run_episode": "episode",
+    "aggregate": "metrics",
+    "driving_score": "metrics",
+}
+
+if TYPE_CHECKING:
+    from model.evaluation.closed_loop.episode import EpisodeResult, closed_loop_routes, run_episode
+    from model.evaluation.closed_loop.metrics import aggregate, driving_score
+    from model.evaluation.closed_loop.policy import DrivingPolicy, Observation, WorldView
+    from model.evaluation.closed_loop.routes import EpisodeSpec, make_route
+
+
+def __getattr__(name: str) -> Any:
+    """The package's names, imported on first use (``worlddrive --help`` stays cheap)."""
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+
 
 __all__ = [
     "DrivingPolicy",

@@ -2,8 +2,10 @@
 
 ``run_episode(spec, policy)``:
 
-1. warm-up, t = -1.5 .. 0 s: the ego drives the route centreline at its start speed (scripted)
-   while the world runs, and the camera renders the history frames at -1.5, -1.0, -0.5 and 0 s;
+1. warm-up, t = -4 .. 0 s: the route expert drives the ego from its start speed (the ego's
+   history, as a log gives it: a planner starts from a state a driver produced, e.g. already
+   braking for a slow lead, as in the benchmark's samples) while the world runs, and the camera
+   renders the history frames at -1.5, -1.0, -0.5 and 0 s;
 2. every tick (0.5 s) the policy gets an ``Observation`` (the latest frame, the four latest
    frames, the ego status with the route's driving command by OpenScene's rule, and for
    privileged policies the world state) and answers an (8, 3) plan;
@@ -30,6 +32,7 @@ import numpy as np
 from model.data.scene_builder import driving_command
 from model.evaluation.closed_loop.camera import EgoCamera
 from model.evaluation.closed_loop.metrics import EpisodeRecorder, aggregate
+from model.evaluation.closed_loop.planners import RouteExpertPolicy
 from model.evaluation.closed_loop.policy import SIM_DT_S, STEPS_PER_TICK, TICK_S, DrivingPolicy, Observation
 from model.evaluation.closed_loop.routes import WARMUP_S, EpisodeSpec, make_route, without_agents
 from model.evaluation.closed_loop.tracker import TrajectoryTracker
@@ -60,7 +63,9 @@ class EpisodeResult:
     plans: list[list[list[float]]] = field(default_factory=list)  # the active plan per tick (map frame)
     frames: list[np.ndarray] = field(default_factory=list)  # per tick (record=True only)
     agent_states: list[np.ndarray] = field(default_factory=list)  # (A, 3) poses per tick (record)
-    light_states: list[list[int]] = field(default_factory=list)  # per tick (record)
+    light_states: list[list[int]] = field(default_factory=list)  # route signals' states per tick (record)
+    tick_poses: list[list[float]] = field(default_factory=list)  # the ego's map pose per tick (record)
+    lights: list = field(default_factory=list)  # TrafficLights (one step) per tick, or None (record)
 
     @property
     def driving_score(self) -> float:
@@ -96,6 +101,10 @@ def ego_status(state: VehicleState, limits: VehicleLimits, route: np.ndarray) ->
     )
 
 
+def _status(state: VehicleState, limits: VehicleLimits, spec: EpisodeSpec) -> EgoStatus:
+    return ego_status(state, limits, spec.road_map.route)
+
+
 def _initial_state(spec: EpisodeSpec, s: float, speed: float, limits: VehicleLimits) -> VehicleState:
     route = spec.route
     x, y, heading = route.poses(s)
@@ -120,26 +129,39 @@ def run_episode(
     camera = EgoCamera(spec.road_map, spec.camera_height, spec.camera_width) if needs_camera else None
     blank = np.zeros((spec.camera_height, spec.camera_width, 3), dtype=np.uint8)
 
-    # 1. warm-up: the ego on the route centreline at its start speed, the history frames
+    # 1. warm-up: the route expert drives the ego (its history, like a log); the history frames
     warm_steps = int(round(WARMUP_S / SIM_DT_S))
+    first_frame = warm_steps - (HISTORY_TICKS - 1) * STEPS_PER_TICK
     history: list[np.ndarray] = []
     state = _initial_state(spec, spec.start_s - spec.start_speed * WARMUP_S, spec.start_speed, limits)
+    warm_expert, warm_tracker = RouteExpertPolicy(), TrajectoryTracker(limits)
+    warm_expert.reset(spec)
     for k in range(warm_steps + 1):
-        if k % STEPS_PER_TICK == 0:
+        if k >= first_frame and (k - first_frame) % STEPS_PER_TICK == 0:
             history.append(camera.render(state.pose, world.tracks(), world.lights_now()) if camera else blank)
         if k == warm_steps:
             break
+        now = world.time_s
+        if k % STEPS_PER_TICK == 0:
+            view = Observation(
+                0,
+                now,
+                blank,
+                np.stack([blank] * HISTORY_TICKS),
+                _status(state, limits, spec),
+                world.view(state),
+            )
+            warm_tracker.set_plan(warm_expert.plan(view), state, now)
+        state = step(state, *warm_tracker.command(state, now), limits)
         world.step(state)
-        state = _initial_state(
-            spec, spec.start_s - spec.start_speed * (WARMUP_S - (k + 1) * SIM_DT_S), spec.start_speed, limits
-        )
 
     policy.reset(spec)
     tracker = TrajectoryTracker(limits)
     recorder = EpisodeRecorder(spec, limits)
     result = EpisodeResult(spec.token, policy.name, {}, 0, 0, "duration")
     n_ticks = int(math.ceil(spec.steps / STEPS_PER_TICK))
-    goal_s = spec.start_s + REAR_AXLE_TO_CENTER_M + spec.goal_distance_m
+    start_s = float(spec.route.project(np.array([[state.x, state.y]]))[0][0])
+    goal_s = start_s + REAR_AXLE_TO_CENTER_M + spec.goal_distance_m
     wall_start = time.perf_counter()
     pending: np.ndarray | None = None  # a late plan, used from the next tick
     pending_state, pending_time = state, 0.0
@@ -155,7 +177,7 @@ def run_episode(
             timestamp_s=t,
             frame=history[-1],
             frames=frames,
-            ego_status=ego_status(state, limits, spec.road_map.route),
+            ego_status=_status(state, limits, spec),
             privileged=world.view(state) if privileged else None,
         )
         if realtime_hz is not None:
@@ -179,6 +201,8 @@ def run_episode(
             result.agent_states.append(world.poses.copy())
             result.light_states.append(list(world.route_lights()[1]))
             result.frames.append(history[-1])
+            result.tick_poses.append(state.pose.tolist())
+            result.lights.append(world.lights_now())
         for sub in range(STEPS_PER_TICK):
             now = t + sub * SIM_DT_S
             accel, steer = tracker.command(state, now)
@@ -227,8 +251,6 @@ def _plan_in_map(plan: np.ndarray, state: VehicleState) -> np.ndarray:
 def reference_spec(spec: EpisodeSpec, attempts: int = 4) -> EpisodeSpec:
     """``spec`` with the route expert's progress filled in, and the agents the expert collides with
     removed first (as the open-loop benchmark removes the agents its expert hits)."""
-    from model.evaluation.closed_loop.planners import RouteExpertPolicy
-
     for _ in range(attempts):
         result = run_episode(spec, RouteExpertPolicy())
         hits = {event["agent"] for event in result.metrics["collision_events"]}

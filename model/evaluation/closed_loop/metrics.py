@@ -113,7 +113,7 @@ class EpisodeRecorder:
         self.ttc_steps = 0
         self.ttc_events = 0
         self._ttc_prev = False
-        self.best_route_s = self.spec.start_s + REAR_AXLE_TO_CENTER_M
+        self.best_route_s = -math.inf
         self.start_centre_s: float | None = None
         self.checkpoint_passed = False
         self.distance_m = 0.0
@@ -183,7 +183,7 @@ class EpisodeRecorder:
         distance = float(road_map.route_distance(centre[None])[0])
         centre_s = float(road_map.route_progress(centre[None])[0])
         if self.start_centre_s is None:
-            self.start_centre_s = centre_s
+            self.start_centre_s = self.best_route_s = centre_s
         if distance <= OFF_ROUTE_M:
             self.best_route_s = max(self.best_route_s, centre_s)
             if self.spec.checkpoint_s is not None and centre_s >= self.spec.checkpoint_s:
@@ -295,7 +295,7 @@ class EpisodeRecorder:
         """The episode's metrics and its driving score (all JSON-ready)."""
         spec = self.spec
         start = self.start_centre_s if self.start_centre_s is not None else spec.start_s
-        progress = max(0.0, self.best_route_s - start)
+        progress = max(0.0, self.best_route_s - start) if math.isfinite(self.best_route_s) else 0.0
         at_fault = [c for c in self.collisions if c.at_fault]
         vehicle_faults = [c for c in at_fault if c.kind != "static"]
         static_faults = [c for c in at_fault if c.kind == "static"]

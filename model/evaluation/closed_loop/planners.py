@@ -26,7 +26,7 @@ from model.data.agents import T0_INDEX, TIMELINE_STEPS, AgentTracks, IDMParams, 
 from model.data.geometry import Path, poses_to_local, wrap_angle
 from model.data.scene_builder import REFERENCE_SPEED_FRACTIONS
 from model.data.traffic_lights import GREEN
-from model.evaluation.closed_loop.policy import Observation, WorldView
+from model.evaluation.closed_loop.policy import POLICY_NAMES, Observation, WorldView
 from model.evaluation.closed_loop.routes import EpisodeSpec
 from model.evaluation.ego import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
 from model.evaluation.pdm import PDMScorer, ScorerContext
@@ -38,7 +38,6 @@ EXPERT_IDM = IDMParams(max_accel=1.5, max_decel=4.0, max_jerk=3.0, max_lateral_a
 CORRIDOR_MARGIN_M = 0.5
 YIELD_HORIZON_S = 3.0
 STOP_DECEL = 3.0
-POLICY_NAMES = ("worlddrive", "worlddrive-rewarder", "constant-velocity", "pdm-closed", "expert")
 
 
 class ConstantVelocityPolicy:

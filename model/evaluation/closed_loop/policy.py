@@ -25,6 +25,8 @@ if TYPE_CHECKING:
 TICK_S = 0.5  # planning period (2 Hz), the spacing of the camera history
 SIM_DT_S = 0.1  # vehicle, tracker and traffic step (10 Hz)
 STEPS_PER_TICK = int(round(TICK_S / SIM_DT_S))
+# the in-process policies of ``planners`` (``make_policy``), in table order
+POLICY_NAMES = ("worlddrive", "worlddrive-rewarder", "constant-velocity", "pdm-closed", "expert")
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from model.evaluation.closed_loop.policy import SIM_DT_S
 from model.evaluation.ego import EGO_FRONT_M
 
 CLOSED_LOOP_SEED = 24_000  # keeps these draws apart from the open-loop benchmark's
-WARMUP_S = 1.5  # the ego drives the route at its start speed this long before t = 0 (frame history)
+WARMUP_S = 4.0  # the route expert drives the ego this long before t = 0 (its history and frames)
 YELLOW_S = 3.0
 ALL_RED_S = 1.0
 GOAL_FRACTION = 0.8
