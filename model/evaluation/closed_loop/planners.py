@@ -1,12 +1,13 @@
 """In-process driving policies: constant velocity, the route expert, PDM-Closed, WorldDrive.
 
 * ``constant-velocity``: NAVSIM's ConstantVelocityAgent, the current speed straight ahead;
-* ``expert``: the privileged route-following expert, IDM along the route centreline at the route's
-  cruise speed (curve speed limit, jerk limit) behind the nearest obstacle on the route corridor:
-  agents in it (moving at their speed along the route), agents whose constant-velocity forecast
-  crosses it within ``YIELD_HORIZON_S`` (held where they cross) and a red or yellow route signal
-  it can still stop for (held until green). It plays the procedural benchmark's expert (which has
-  no log to replay in a closed loop) and its progress normalises everyone's;
+* ``expert``: the privileged route-following expert, IDM along the route centreline at the
+  route's cruise speed (slowing ahead of curves at a comfortable rate, jerk limit) behind the
+  nearest obstacle on the route corridor: agents in it (moving at their speed along the route),
+  agents whose constant-velocity forecast crosses it within ``YIELD_HORIZON_S`` (held where they
+  cross) and a red or yellow route signal it can still stop for (held until green). It plays the
+  procedural benchmark's expert (there is no log to replay in a closed loop) and its progress
+  normalises everyone's;
 * ``pdm-closed``: the PDM-Closed-style privileged reference of the open-loop benchmark: the same
   IDM proposals at ``REFERENCE_SPEED_FRACTIONS`` of the cruise speed, PDM-scored
   (``model.evaluation.pdm``, joint EP) against constant-velocity forecasts of the agents, the best
@@ -22,13 +23,14 @@ import math
 
 import numpy as np
 
-from model.data.agents import T0_INDEX, TIMELINE_STEPS, AgentTracks, IDMParams, Vehicle, simulate_path
+from model.data.agents import T0_INDEX, TIMELINE_STEPS, AgentTracks, IDMParams
 from model.data.geometry import Path, poses_to_local, wrap_angle
 from model.data.scene_builder import REFERENCE_SPEED_FRACTIONS
 from model.data.traffic_lights import GREEN
 from model.evaluation.closed_loop.policy import POLICY_NAMES, Observation, WorldView
 from model.evaluation.closed_loop.routes import EpisodeSpec
-from model.evaluation.ego import EGO_FRONT_M, EGO_REAR_M, EGO_WIDTH_M
+from model.evaluation.closed_loop.world import idm_accel
+from model.evaluation.ego import EGO_FRONT_M, EGO_WIDTH_M
 from model.evaluation.pdm import PDMScorer, ScorerContext
 from model.types import NUM_POSES, POSE_INTERVAL_S
 
@@ -38,6 +40,8 @@ EXPERT_IDM = IDMParams(max_accel=1.5, max_decel=4.0, max_jerk=3.0, max_lateral_a
 CORRIDOR_MARGIN_M = 0.5
 YIELD_HORIZON_S = 3.0
 STOP_DECEL = 3.0
+CURVE_PREVIEW_M = 60.0
+CURVE_DECEL = 1.2
 
 
 class ConstantVelocityPolicy:
@@ -66,9 +70,18 @@ class _RouteIDM:
 
     def __init__(self) -> None:
         self._holding = False
+        self._limits: tuple[Path, np.ndarray] | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
         self._holding = False
+        self._limits = None
+
+    def _curve_limit(self, route: Path) -> np.ndarray:
+        """Per route vertex: the speed it may be passed at (lateral acceleration bound), cached."""
+        if self._limits is None or self._limits[0] is not route:
+            kappa = np.maximum(np.abs(route.curvature), 1e-6)
+            self._limits = (route, np.sqrt(EXPERT_IDM.max_lateral_accel / kappa))
+        return self._limits[1]
 
     def close(self) -> None:
         pass
@@ -115,25 +128,59 @@ class _RouteIDM:
         route: Path = view.route
         s_ego = float(route.project(view.ego[None, :2])[0][0])
         obstacle = self._obstacle(view, s_ego)
+        limit = self._curve_limit(route)
         plans = []
         for fraction in fractions:
-            lead = Vehicle(
-                "obstacle", float(obstacle[0]), 0.0, 0.0, 0.0, 0.0, "scripted", scripted_s=obstacle
-            )
-            ego = Vehicle(
-                "ego",
+            run_s = rollout(
+                route,
+                limit,
                 s_ego,
                 view.ego_speed,
+                float(np.clip(view.ego_acceleration, -EXPERT_IDM.max_decel, EXPERT_IDM.max_accel)),
                 max(fraction * view.cruise_speed, 0.5),
-                EGO_FRONT_M,
-                EGO_REAR_M,
-                params=EXPERT_IDM,
-                a0=float(np.clip(view.ego_acceleration, -EXPERT_IDM.max_decel, EXPERT_IDM.max_accel)),
+                obstacle,
             )
-            run = simulate_path(route, [lead, ego], SIM_STEPS, start_time_s=0.0)["ego"]
-            poses = route.poses(run.s[5::5])
+            poses = route.poses(run_s[5::5])
             plans.append(poses_to_local(poses, view.ego))
         return np.stack(plans)
+
+
+def rollout(
+    route: Path,
+    curve_limit: np.ndarray,
+    s0: float,
+    v0: float,
+    a0: float,
+    cruise: float,
+    obstacle: np.ndarray,
+) -> np.ndarray:
+    """(SIM_STEPS,) rear-axle arc lengths of IDM along ``route`` behind ``obstacle`` (arc lengths).
+
+    The desired speed at s anticipates curves: min(cruise, sqrt(v_c(s')^2 + 2 b (s' - s))) over the
+    next ``CURVE_PREVIEW_M``, v_c the vertex's curve limit and b = ``CURVE_DECEL`` (so the expert
+    slows before a turn at a comfortable rate instead of braking when the turn comes into view).
+    """
+    spacing = max(route.length / max(len(route.s) - 1, 1), 1e-3)
+    window = int(np.ceil(CURVE_PREVIEW_M / spacing))
+    offsets = np.arange(window) * spacing
+    s, v, a = s0, max(v0, 0.0), a0
+    out = np.empty(SIM_STEPS)
+    for k in range(SIM_STEPS):
+        out[k] = s
+        start = int(np.clip(np.searchsorted(route.s, s), 0, len(route.s) - 1))
+        ahead = curve_limit[start : start + window]
+        desired = min(cruise, float(np.min(np.sqrt(ahead**2 + 2 * CURVE_DECEL * offsets[: len(ahead)]))))
+        gap = float(obstacle[k]) - (s + EGO_FRONT_M)
+        lead_v = (
+            (float(obstacle[min(k + 1, SIM_STEPS - 1)]) - float(obstacle[k])) / 0.1
+            if k + 1 < SIM_STEPS
+            else 0.0
+        )
+        a = idm_accel(EXPERT_IDM, v, a, desired, gap if gap < 1e4 else math.inf, max(lead_v, 0.0))
+        new_v = max(0.0, v + a * 0.1)
+        s += 0.5 * (v + new_v) * 0.1
+        v = new_v
+    return out
 
 
 class RouteExpertPolicy(_RouteIDM):
