@@ -10,7 +10,8 @@ step the tracker reads the reference ``preview_s`` ahead of the time elapsed sin
   arc length along the reference (so a plan's timing is followed, not only its speeds); a plan that
   stands still (its reference speed near 0 and the ego nearly stopped) is held with the brakes;
 * lateral: pure pursuit at a look-ahead of ``lookahead_min_m + lookahead_gain_s * v`` along the
-  reference path (extended straight beyond its end), delta = atan(2 L sin(alpha) / l_d).
+  reference path (extended beyond its end along the plan's last heading), delta = atan(2 L sin(alpha)
+  / l_d).
 """
 
 from __future__ import annotations
@@ -61,12 +62,9 @@ class Reference:
         self.times = t
         self.points = points
         self.arc = np.concatenate([[0.0], np.cumsum(steps)])
-        end_velocity = self.spline(self.horizon_s, 1)
-        end_heading = math.atan2(end_velocity[1], end_velocity[0]) if np.hypot(*end_velocity) > 1e-3 else None
-        if end_heading is None and self.arc[-1] > 0.5:
-            last = points[-1] - points[np.searchsorted(self.arc, self.arc[-1] - 0.5)]
-            end_heading = math.atan2(last[1], last[0])
-        self.end_heading = origin.heading if end_heading is None else end_heading
+        # past its end the path goes on along the plan's own final heading (at low speeds the
+        # direction between the last poses is mostly noise)
+        self.end_heading = origin.heading + float(plan[-1, 2])
 
     def speed(self, elapsed: float) -> tuple[float, float]:
         """Reference speed and acceleration along the path at ``elapsed`` seconds after the plan."""
