@@ -72,4 +72,4 @@ def test_drive_and_loadtest_fleet_mode_parse_to_the_same_fleet() -> None:
         url="http://h:1", vehicles=3, hz=4.0, episodes=2, duration_s=7.0, stateless=True, camera_size=(32, 64)
     )
     assert config_from(drive, drive.duration) == expected
-    assert config_from(fleet, fleet.duration) == DriveConfig(**{**expected.__dict__, "k": 5})  # loadtest's --k
+    assert config_from(fleet, fleet.duration) == DriveConfig(**{**expected.__dict__, "k": 5})  # its --k
