@@ -159,10 +159,12 @@ class Settings(BaseSettings):
         description="frames one stream keeps (at the model's resolution); frames older than t - 1.5 s "
         "are dropped anyway, so this only bounds clients that tick faster than the history needs",
     )
-    stream_max_stream_bytes: int = Field(
-        default=2 * 1024 * 1024,
+    stream_max_stream_bytes: int | None = Field(
+        default=None,
         ge=1024,
-        description="bytes of decoded frames one stream keeps; the oldest frames go first",
+        description="bytes of decoded frames one stream keeps, the oldest going first; unset: only "
+        "stream_max_frames bounds it. Leave room for five frames at the model's resolution (64x128x3 "
+        "bytes each for the cpu preset, 512x1024x3 for the paper's), or ticks cannot plan",
     )
     stream_timestamp_tolerance_s: float = Field(
         default=0.1,

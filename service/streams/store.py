@@ -99,7 +99,7 @@ class StreamLimits:
     max_streams: int = 1024
     max_bytes: int = 256 * 1024 * 1024
     max_frames: int = 32
-    max_stream_bytes: int = 2 * 1024 * 1024
+    max_stream_bytes: int | None = None  # None: max_frames frames are the only bound
     tolerance_s: float = 0.1
 
 
@@ -217,8 +217,6 @@ class StreamStore:
         """Keep ``frame`` (at the model's resolution) as the stream's newest and pick the tick's four
         frames; raises :class:`WarmingUp` (the frame is kept) while the history does not cover them."""
         size = int(frame.nbytes)
-        if size > self.limits.max_stream_bytes:
-            raise ValueError(f"one frame of {size} bytes is over the per-stream cap")
         with self._lock:
             key = (tenant, stream_id)
             stream = self._use(tenant, stream_id)
@@ -280,7 +278,7 @@ class StreamStore:
         while len(stream.frames) > 1 and (
             stream.frames[0][0] < horizon  # older than any target of this tick or a later one
             or len(stream.frames) > limits.max_frames
-            or stream.bytes > limits.max_stream_bytes
+            or (limits.max_stream_bytes is not None and stream.bytes > limits.max_stream_bytes)
         ):
             _, dropped = stream.frames.popleft()
             stream.bytes -= int(dropped.nbytes)
