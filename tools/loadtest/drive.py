@@ -418,6 +418,8 @@ def summarise(config: DriveConfig, vehicles: list[dict[str, Any]], wall_s: float
         "missed_ticks": missed,
         "missed_tick_rate": round(missed / ticks, 4) if ticks else None,
         "latency_ms": _percentiles_ms(latencies),
+        # A stream's first tick also uploads its three earlier frames: its latency is theirs too.
+        "latency_ms_after_first_tick": _percentiles_ms([t for e in episodes for t in e["latencies_s"][1:]]),
         "request_latency_ms": _percentiles_ms([t for s in stats for t in s["request_latency_s"]]),
         "statuses": dict(sorted(statuses.items())),
         "fallback_ticks": sum(s["fallbacks"] for s in stats),

@@ -36,6 +36,7 @@ def test_a_short_fleet_drives_on_streams_and_deletes_them(model, tmp_path) -> No
         assert 0 <= report["driving"]["driving_score"] <= 1 and report["driving"]["episodes"] == 2
         latency = report["latency_ms"]
         assert 0 < latency["p50"] <= latency["p90"] <= latency["p99"] <= latency["max"]
+        assert report["latency_ms_after_first_tick"]["max"] <= latency["max"]
         assert 0 <= report["missed_ticks"] <= ticks and len(report["per_vehicle"]) == 2
         timing = report["server_timing_ms"]
         assert timing["model"] > 0 and timing["server_total"] >= timing["model"]
