@@ -35,15 +35,19 @@ test: lint browser
 test-fast: install
 	$(BIN)/python -m pytest -m "not slow"
 
-# Headless Chromium for tests/web/test_browser.py: Debian's chromium + chromium-driver, installed when
-# missing and we are root (a fresh Debian machine or container); otherwise the test says how and skips.
+# System programs two tests drive: headless Chromium for tests/web/test_browser.py (Debian's chromium +
+# chromium-driver) and nginx for tests/service/test_stream_routing.py (the shipped sticky-routing
+# config), installed when missing and we are root (a fresh Debian machine or container); otherwise the
+# tests say how and skip.
 browser:
-	@if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then \
+	@missing=""; \
+	if [ ! -x /usr/bin/chromium ] || [ ! -x /usr/bin/chromedriver ]; then missing="chromium chromium-driver"; fi; \
+	if ! command -v nginx >/dev/null && [ ! -x /usr/sbin/nginx ]; then missing="$$missing nginx-light"; fi; \
+	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-	      chromium chromium-driver; \
+	    apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $$missing; \
 	  else \
-	    echo "chromium/chromedriver missing: apt-get install chromium chromium-driver (browser test skips)"; \
+	    echo "missing: apt-get install$$missing (the browser / stream-routing tests skip)"; \
 	  fi; \
 	fi
 
