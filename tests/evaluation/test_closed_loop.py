@@ -209,3 +209,22 @@ def test_episode_mp4_decodes_with_one_frame_per_tick(tmp_path) -> None:
     assert len(frames) == result.ticks == 6
     assert frames[0].shape == (96, 192 + 96, 3)
     assert frames[0].std() > 10  # a picture, not a blank frame
+
+
+def test_driving_score_is_penalties_times_the_weighted_average() -> None:
+    from model.evaluation.closed_loop import driving_score
+
+    perfect = {
+        "nc": 1.0,
+        "dac": 1.0,
+        "ddc": 1.0,
+        "tlc": 1.0,
+        "mp": 1.0,
+        "ep": 1.0,
+        "ttc": 1.0,
+        "comfort": 1.0,
+    }
+    assert driving_score(perfect) == pytest.approx(1.0)
+    assert driving_score(perfect | {"ep": 0.5}) == pytest.approx((5 * 0.5 + 5 + 2) / 12)
+    assert driving_score(perfect | {"comfort": 0.0, "nc": 0.5}) == pytest.approx(0.5 * 10 / 12)
+    assert driving_score(perfect | {"tlc": 0.0}) == 0.0

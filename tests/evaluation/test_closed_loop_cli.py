@@ -50,3 +50,26 @@ def test_parallel_workers_give_the_serial_results() -> None:
     assert [r.ego_states for r in serial["constant-velocity"]] == [
         r.ego_states for r in parallel["constant-velocity"]
     ]
+
+
+def test_the_shipped_checkpoint_drives_a_short_episode() -> None:
+    from pathlib import Path
+
+    import numpy as np
+    import pytest
+
+    from model.evaluation.closed_loop import make_route, run_episode
+    from model.evaluation.closed_loop.planners import WorldDrivePolicy
+
+    checkpoint = Path(__file__).resolve().parents[2] / "checkpoints" / "worlddrive-cpu"
+    if not checkpoint.is_dir():
+        pytest.skip("no shipped checkpoint")
+    from model.worlddrive import WorldDrive
+
+    policy = WorldDrivePolicy(WorldDrive.from_pretrained(checkpoint), rewarder=True)
+    spec = make_route("test", 2, duration_s=1.5)
+    result = run_episode(spec, policy, record=True)
+    assert result.ticks == 3 and len(result.latencies_s) == 3 and policy.k == 5
+    plans = np.asarray(result.plans)
+    assert plans.shape == (3, 8, 3) and np.isfinite(plans).all()
+    assert result.frames[0].shape == (64, 128, 3) and result.frames[0].std() > 5
