@@ -74,7 +74,7 @@ YELLOW_S = 3.0
 STOP_DECEL = 3.0  # a vehicle stops for a non-green signal if it can at this deceleration
 
 
-def _box_signals(box: np.ndarray, n_forward: int, n_backward: int, n_cross: int, w: float):
+def intersection_signals(box: np.ndarray, n_forward: int, n_backward: int, n_cross: int, w: float):
     """Stop-line polygons, pole poses and phase group ("A" main road, "B" cross road) per signal."""
     half_x, y_low, y_high = box[1, 0], box[0, 1], box[2, 1]
     g, d = STOP_LINE_GAP_M, STOP_LINE_DEPTH_M
@@ -107,7 +107,7 @@ def _phases(rng: np.random.Generator, times: np.ndarray) -> dict[str, np.ndarray
     return {"A": a.astype(np.int8), "B": b.astype(np.int8)}
 
 
-def _stop_s(path: Path, polygon: np.ndarray) -> float | None:
+def stop_line_arc_length(path: Path, polygon: np.ndarray) -> float | None:
     """Arc length on ``path`` where it enters the stop-line polygon (None if it never does)."""
     s, lateral = path.project(polygon.mean(0)[None])
     if abs(lateral[0]) > 6.0 or s[0] <= 0.5 or s[0] >= path.length - 0.5:
@@ -160,7 +160,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
     turn = str(rng.choice(["left", "right", "straight"], p=[0.35, 0.3, 0.35]))
     built = build_intersection(rng, turn, n_forward, n_backward, lane_width)
     box, n_cross = built.road_map.extra["box"], built.road_map.extra["n_cross"]
-    signals = _box_signals(box, n_forward, n_backward, n_cross, lane_width)
+    signals = intersection_signals(box, n_forward, n_backward, n_cross, lane_width)
     route = Path(built.road_map.route)
     paths = {"route": route} | {lane_id: Path(points) for lane_id, points in built.paths.items()}
     warm = int(round(WARMUP_S / DT_S))
@@ -174,7 +174,7 @@ def _try_hard(rng: np.random.Generator, index: int, seed: int) -> DrivingSample 
                 continue
             lane_group = "main_f" if path_id == "route" else path_id.rstrip("0123456789")
             if lane_group == name:
-                s_stop = _stop_s(path, polygon)
+                s_stop = stop_line_arc_length(path, polygon)
                 if s_stop is not None:
                     stop_on[path_id] = (s_stop, phase[group])
     s_stop_route = stop_on["route"][0]

@@ -13,7 +13,13 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-CLI_MODULES = {"model.convert.cli", "model.evaluation.cli", "model.export.cli", "model.training.cli"}
+CLI_MODULES = {
+    "model.convert.cli",
+    "model.evaluation.cli",
+    "model.evaluation.closed_loop.command",
+    "model.export.cli",
+    "model.training.cli",
+}
 # Import edges allowed to break the rules below (none today).
 KNOWN: set[tuple[str, str]] = set()
 

@@ -13,8 +13,12 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
+import torch
+
 from model.evaluation.closed_loop.episode import EpisodeResult, reference_spec, run_episode
+from model.evaluation.closed_loop.planners import make_policy
 from model.evaluation.closed_loop.routes import EpisodeSpec, make_route
+from model.worlddrive import WorldDrive
 
 _POLICIES: dict[str, object] = {}
 _FACTORY: PolicyFactory | None = None
@@ -28,16 +32,10 @@ class PolicyFactory:
     torch_threads: int = 1
 
     def build(self, name: str):
-        from model.evaluation.closed_loop.planners import make_policy
-
         model = None
         if name.startswith("worlddrive"):
             model = _POLICIES.get("__model__")
             if model is None:
-                import torch
-
-                from model.worlddrive import WorldDrive
-
                 torch.set_num_threads(self.torch_threads)
                 if self.checkpoint is None:
                     raise ValueError(f"{name} needs a checkpoint")

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
 from model.data.agents import T0_INDEX, TIMELINE_STEPS, AgentTracks, IDMParams
 from model.data.geometry import Path, poses_to_local, wrap_angle
@@ -33,6 +34,7 @@ from model.evaluation.closed_loop.world import idm_accel
 from model.evaluation.ego import EGO_FRONT_M, EGO_WIDTH_M
 from model.evaluation.pdm import PDMScorer, ScorerContext
 from model.types import NUM_POSES, POSE_INTERVAL_S
+from model.worlddrive import WorldDrive
 
 PLAN_TIMES_S = POSE_INTERVAL_S * np.arange(1, NUM_POSES + 1)
 SIM_STEPS = NUM_POSES * 5 + 1  # 10 Hz over the 4 s horizon
@@ -262,8 +264,6 @@ class WorldDrivePolicy:
         pass
 
     def plan(self, observation: Observation) -> np.ndarray:
-        import torch
-
         frames = self.model.prepare_frames(list(observation.frames), self.model.planner_image_size)
         ego = torch.from_numpy(observation.ego_status.to_vector()[None])
         output = self.model.plan(frames[None], ego, k=self.k)
@@ -283,8 +283,6 @@ def make_policy(name: str, checkpoint: str | None = None, model=None):
         return PDMClosedPolicy()
     if name in ("worlddrive", "worlddrive-rewarder"):
         if model is None:
-            from model.worlddrive import WorldDrive
-
             if checkpoint is None:
                 raise ValueError(f"{name} needs a checkpoint")
             model = WorldDrive.from_pretrained(checkpoint)

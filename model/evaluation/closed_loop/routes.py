@@ -26,7 +26,7 @@ import numpy as np
 from model.data.agents import IDMParams
 from model.data.generate import split_seed
 from model.data.geometry import Path
-from model.data.hard import _box_signals, _stop_s
+from model.data.hard import intersection_signals, stop_line_arc_length
 from model.data.roads import BuiltRoads, Marking, RoadMap, build_intersection, build_straight_or_curve
 from model.data.scene_builder import populate_traffic
 from model.data.traffic_lights import GREEN, RED, YELLOW, TrafficLights
@@ -141,7 +141,7 @@ def _signals(
     n_forward = sum(1 for lane in road_map.lanes if lane.lane_id.startswith("main_f"))
     n_backward = sum(1 for lane in road_map.lanes if lane.lane_id.startswith("main_b"))
     width = road_map.lanes[0].width
-    signals = _box_signals(box, n_forward, n_backward, n_cross, width)
+    signals = intersection_signals(box, n_forward, n_backward, n_cross, width)
     times = -WARMUP_S + SIM_DT_S * np.arange(steps)
     group_a, group_b = _phases(rng, times)
     states = np.stack([group_a if group == "A" else group_b for *_, group in signals])
@@ -156,7 +156,7 @@ def _signals(
         group = "main_f" if path_id == "route" else path_id.rstrip("0123456789")
         for light, (name, polygon, _, _) in enumerate(signals):
             if name == group:
-                s_stop = _stop_s(path, polygon)
+                s_stop = stop_line_arc_length(path, polygon)
                 if s_stop is not None:
                     stops[path_id] = (s_stop, light)
     markings = list(road_map.markings)
