@@ -623,11 +623,23 @@ class WorldDrive(nn.Module):
 
         low_frames (B, 4, 3, Hw, Ww) at world-model size; candidates (B, K, 8, 3) -> (B, K, 16, h, w).
         All K candidates of a row share that row's noise (as ``forward_wm`` in the authors'
-        ``navsim/agents/worlddrive/worlddrive_agent.py``).
+        ``navsim/agents/worlddrive/worlddrive_agent.py``). The VAE encode, then
+        :meth:`world_model_targets_from_latents` (what training runs on cached latents).
         """
+        latents = self.vae.encode_history(low_frames.to(self.device))
+        return self.world_model_targets_from_latents(latents, candidates, seed)
+
+    @torch.no_grad()
+    def world_model_targets_from_latents(
+        self, history_latents: torch.Tensor, candidates: torch.Tensor, seed: int | Sequence[int] = 0
+    ) -> torch.Tensor:
+        """:meth:`world_model_targets` from VAE history latents (B, 2, 16, h, w) at the world-model
+        size: the simulating model's adapter, trajectory encoder and TA-DiT (``simulation_parts``: the
+        simulation world model where the config has one), one denoising step per candidate."""
         batch, num_candidates = candidates.shape[:2]
         adapter, _, world_model = self.simulation_parts
-        adapted = self.encode_history(low_frames.to(self.device), adapter)
+        with self._autocast():
+            adapted = adapter(history_latents.to(self.device)).float()
         adapted = adapted.repeat_interleave(num_candidates, dim=0)
         seeds = [int(seed)] * batch if isinstance(seed, int) else list(seed)
         row_seeds = [s for s in seeds for _ in range(num_candidates)]

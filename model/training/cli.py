@@ -94,6 +94,13 @@ def _positive(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
 def _crop(text: str) -> tuple[int, int]:
     try:
         height, width = (int(part) for part in text.lower().split("x"))
@@ -188,6 +195,14 @@ def _add_phase_knobs(parser: argparse.ArgumentParser, phase: str, curriculum: bo
         parser.add_argument("--crop", type=_crop, default=(32, 64), help="random crop HxW (default 32x64)")
     elif phase == "world-model":
         parser.add_argument("--counterfactual-fraction", type=float, default=0.5)
+        parser.add_argument(
+            "--representation-steps",
+            type=_non_negative,
+            default=None,
+            help="presets with two world models (paper): fine-tuning steps of the planner-size "
+            "representation model after it starts from the trained simulation model (0: the copy "
+            "only; default: the world-model phase's steps)",
+        )
         parser.add_argument(
             "--trajectory-adaln",
             action="store_true",

@@ -10,8 +10,19 @@ checkpoints; every rank trains its slice of each batch.
 Two image sizes: the world model (TA-DiT) and the rewarder's L_align targets work at the preset's
 ``world_model_image_size``, the planner (and the rewarder, which reads the planner's visual tokens)
 at its ``planner_image_size``. The full frame cache and its latents are at the world-model size; a
-second, history-only frame cache and its latents are at the planner size. A preset whose two sizes
-are equal (``cpu``) uses the one cache for both, exactly as before the split.
+second frame cache and its latents are at the planner size: history-only, or history and futures
+(``contents="video"``) where the config has two world models. A preset whose two sizes are equal
+(``cpu``) uses the one cache for both, exactly as before the split.
+
+Two world models (``simulation_world_model``: the ``paper`` presets). The world-model phase first
+trains the simulation model (``model.simulation``: adapter, trajectory encoder, TA-DiT) on the
+world-size clips, then starts the representation model (``model.adapter``,
+``model.trajectory_encoder``, ``model.world_model``, what the planner inherits) from it and
+fine-tunes it for ``representation_steps`` on the planner-size clips (``RUN_DIR/representation``),
+as the authors' planner-size TA-DWM is a longer run on the same recipe at 512x1024 (its checkpoint
+``tvar_200000.pkl`` against the 256x512 one's ``tvar_100000.pkl``, reference notes 1.9). The
+rewarder's L_align targets come from the simulation model
+(:meth:`model.worlddrive.WorldDrive.world_model_targets_from_latents`, as at inference).
 
 Schedules and the training engine (bf16 autocast, activation checkpointing of the DiT blocks, FSDP2
 sharding of the DiT under torchrun) default per preset (:mod:`model.training.schedule`); a phase's
@@ -44,7 +55,7 @@ from model.training.rewarder_phase import RewarderObjective, prepare_candidates
 from model.training.schedule import PHASES, PhaseDefaults, phase_defaults, training_runtime
 from model.training.trainer import Objective, TrainConfig, train
 from model.training.vae_phase import VAEObjective
-from model.training.world_model_phase import WorldModelObjective
+from model.training.world_model_phase import WorldModelObjective, init_representation
 from model.worlddrive import WorldDrive, fast_bf16
 
 
@@ -83,6 +94,9 @@ class PhaseOptions:
     counterfactual_fraction: float = 0.5
     trajectory_adaln: bool = False  # add the TA-DiT's adaLN trajectory path before training
     keep_planner: bool = False  # world model: adapter frozen, planner and rewarder of ``init`` kept
+    # Two world models: fine-tuning steps of the representation model after it starts from the
+    # trained simulation model (0: the copy only); None: the world-model phase's steps.
+    representation_steps: int | None = None
     representation: str = "inherited"
     align_weight: float = 1.0
     candidate_sampling: str = "paper"  # rewarder: "paper" (top-1, 3 lowest, 3 random) or "served"
@@ -244,7 +258,8 @@ def _unsharded(model: WorldDrive, objective: Objective) -> WorldDrive:
     state = {
         name: value for name, value in model.state_dict().items() if not sharding.is_sharded_tensor(value)
     }
-    state.update(sharding.gathered_state(objective))  # the objective's keys are the model's
+    prefix = getattr(objective, "state_prefix", "")  # where the objective's keys sit in the model's
+    state.update({prefix + name: value for name, value in sharding.gathered_state(objective).items()})
     with torch.device("meta"):
         plain = WorldDrive(model.config, model.vocabulary)
     plain.to_empty(device="cpu")
@@ -284,7 +299,9 @@ def run_vae(options: PhaseOptions, context: DistributedContext) -> dict:
 
 
 def _load_with_latents(options: PhaseOptions, context: DistributedContext) -> tuple[WorldDrive, PhaseInputs]:
-    """The ``init`` model (checked against the benchmark vocabulary) and the phase's caches."""
+    """The ``init`` model (checked against the benchmark vocabulary) and the phase's caches. The
+    planner-size cache holds futures too where the config has two world models (the representation
+    model trains on them; every phase opens the same cache)."""
     anchors = benchmark_anchors(options)
     model = load_model(options.init, options.preset, options.seed, anchors, options.cogvideox)
     check_vocabulary(model, anchors)
@@ -293,13 +310,15 @@ def _load_with_latents(options: PhaseOptions, context: DistributedContext) -> tu
     latents = _latents(options, context, model, frames)
     planner_latents = latents
     if model.planner_image_size != model.world_model_image_size:
-        history = _frames(options, context, anchors, model.planner_image_size, contents="history")
-        planner_latents = _latents(options, context, model, history)
+        contents = "video" if model.simulation is not None else "history"
+        planner_frames = _frames(options, context, anchors, model.planner_image_size, contents=contents)
+        planner_latents = _latents(options, context, model, planner_frames)
     return model, PhaseInputs(frames, latents, planner_latents)
 
 
 def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
-    """TA-DWM on latents of the (frozen) VAE of ``init``, at the world-model size."""
+    """TA-DWM on latents of the (frozen) VAE of ``init``, at the world-model size; with two world
+    models the simulation model there, then the representation model at the planner size."""
     model, inputs = _load_with_latents(options, context)
     if options.trajectory_adaln:
         model.enable_trajectory_adaln()
@@ -309,6 +328,15 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
         if options.activation_checkpointing is None
         else options.activation_checkpointing
     )
+    mode = runtime.dit_sharding if options.sharding is None else options.sharding
+    two = model.simulation is not None
+    # With --keep-planner the rewarder of ``init`` stays; it reads the simulation model's trajectory
+    # encoder where rewarder_candidate_encoder says so, which then stays frozen too.
+    keep_encoder = (
+        options.keep_planner
+        and model.simulation is not None
+        and model.candidate_encoder is model.simulation.trajectory_encoder
+    )
     objective = WorldModelObjective(
         model,
         inputs.latents,
@@ -317,12 +345,20 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
         options.seed,
         train_adapter=not options.keep_planner,
         activation_checkpointing=checkpointing,
+        parts="simulation" if two else "representation",
+        train_trajectory_encoder=not keep_encoder,
     )
-    mode = runtime.dit_sharding if options.sharding is None else options.sharding
     summary = _train(objective, options, context, "world-model", mode)
     summary["activation_checkpointing"] = checkpointing
     objective.release()
     model = _unsharded(model, objective)
+    if two and not options.keep_planner:
+        if summary["reached"] < summary["steps"]:  # stopped early (--stop-after): a rerun continues
+            summary["representation"] = {"skipped": "the simulation model's run is not finished"}
+        else:
+            model, summary["representation"] = _train_representation(
+                model, inputs, options, context, checkpointing, mode
+            )
     if not options.keep_planner:
         # The planner starts from the trained encoders (its inherited copies; refreshed by the planner
         # phase too).
@@ -330,6 +366,42 @@ def run_world_model(options: PhaseOptions, context: DistributedContext) -> dict:
             model.trajectory_encoder, model.world_model.patch_proj, model.world_model.condition_proj
         )
     return _finish(options, context, model, "world-model", summary)
+
+
+def _train_representation(
+    model: WorldDrive,
+    inputs: PhaseInputs,
+    options: PhaseOptions,
+    context: DistributedContext,
+    checkpointing: bool,
+    mode: str,
+) -> tuple[WorldDrive, dict]:
+    """The representation model from the trained simulation model, then ``representation_steps``
+    of L_world on the planner-size clips (in ``run_dir/representation``)."""
+    init_representation(model)
+    steps = options.steps if options.representation_steps is None else options.representation_steps
+    summary: dict = {"steps": steps, "initialised_from": "simulation"}
+    if steps == 0:
+        return model, summary
+    objective = WorldModelObjective(
+        model,
+        inputs.planner_latents,
+        inputs.frames,
+        options.counterfactual_fraction,
+        options.seed,
+        activation_checkpointing=checkpointing,
+        parts="representation",
+    )
+    run = replace(
+        options,
+        steps=steps,
+        epochs=None,
+        warmup_epochs=None,
+        run_dir=str(Path(options.run_dir) / "representation"),
+    )
+    summary.update(_train(objective, run, context, "world-model (representation)", mode))
+    objective.release()
+    return _unsharded(model, objective), summary
 
 
 def run_planner(options: PhaseOptions, context: DistributedContext) -> dict:

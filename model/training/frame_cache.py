@@ -14,10 +14,14 @@ it stores (``.npy`` memory maps in one directory):
   simulation targets.
 
 A cache of ``contents="history"`` holds the ``history`` array only: the planner's input frames at the
-planner's image size when it differs from the world model's (the ``paper`` preset: 512x1024 against
-256x512). Everything else (futures, trajectories, PDM targets) is read from the full cache of the
-same rows at the world-model size, so no future is rendered or stored at the larger size and no
-anchor is scored twice.
+planner's image size when it differs from the world model's, for a config with one world model.
+Everything else (futures, trajectories, PDM targets) is read from the full cache of the same rows at
+the world-model size, so no future is rendered or stored at the larger size and no anchor is scored
+twice. A cache of ``contents="video"`` holds ``history``, ``future`` and ``cf_future`` (the same
+counterfactual anchor as the full cache's row): the planner-size clips the representation world
+model trains on where the config has two world models (``simulation_world_model``, the ``paper``
+presets: 512x1024 against 256x512); its trajectories and PDM targets too are the full cache's, and
+nothing is scored.
 
 Building is parallel (a process pool) and resumable: ``done.npy`` marks finished rows, so an
 interrupted build continues where it stopped. ``meta.json`` names what the cache holds; opening a
@@ -42,7 +46,7 @@ from model.evaluation.anchors import anchor_targets, counterfactual_anchor
 from model.types import NUM_FUTURE_FRAMES, NUM_HISTORY_FRAMES, NUM_POSES, SIM_KEYS
 
 CACHE_VERSION = 1
-CONTENTS = ("full", "history")
+CONTENTS = ("full", "history", "video")
 NUM_SIM_TARGETS = len(SIM_KEYS)
 FLUSH_EVERY = 64
 
@@ -59,7 +63,8 @@ class CacheSpec:
     anchors_sha1: str
     version: int = CACHE_VERSION
     data: str = "procedural"  # model.data.sources.DataSpec: "procedural", "navsim:ROOT", ...
-    contents: str = "full"  # "full": every array of array_layout; "history": the history frames only
+    contents: str = "full"  # "full": every array of array_layout; "history": the history frames only;
+    # "video": the history and both futures (no trajectories, no PDM targets)
 
 
 def anchors_fingerprint(anchors: np.ndarray) -> str:
@@ -76,10 +81,15 @@ def array_layout(spec: CacheSpec) -> dict[str, tuple[tuple[int, ...], np.dtype]]
     }
     if spec.contents == "history":
         return history
-    return {
+    video: dict[str, tuple[tuple[int, ...], np.dtype]] = {
         **history,
         "future": ((n, NUM_FUTURE_FRAMES, h, w, 3), np.dtype(np.uint8)),
         "cf_future": ((n, NUM_FUTURE_FRAMES, h, w, 3), np.dtype(np.uint8)),
+    }
+    if spec.contents == "video":
+        return video
+    return {
+        **video,
         "cf_trajectory": ((n, NUM_POSES, 3), np.dtype(np.float32)),
         "expert": ((n, NUM_POSES, 3), np.dtype(np.float32)),
         "ego": ((n, 8), np.dtype(np.float32)),
@@ -98,7 +108,7 @@ def render_sample(
     contents: str = "full",
 ) -> dict[str, np.ndarray]:
     """Every cached array of one sample (generated, rendered and PDM-scored here); with ``contents``
-    "history" only its history frames (nothing is scored).
+    "history" only its history frames, with "video" its history and both futures (nothing is scored).
 
     Logged camera frames cannot be re-rendered along another trajectory: for a real source
     (``data`` other than procedural) the counterfactual row is the expert and its logged future.
@@ -107,17 +117,19 @@ def render_sample(
     if contents == "history":
         return {"history": sample.history_frames(height, width)}
     expert = sample.expert_trajectory.astype(np.float32)
-    anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
+    if contents != "video":
+        anchor_sims, anchor_pdms = anchor_targets(sample, anchors)
     future = sample.future_frames(height, width)
     if data == "procedural":
         cf_trajectory = anchors[counterfactual_anchor(expert, anchors, split_seed(split, index))]
         cf_future = sample.future_frames(height, width, cf_trajectory.astype(np.float64))
     else:
         cf_trajectory, cf_future = expert, future
+    video = {"history": sample.history_frames(height, width), "future": future, "cf_future": cf_future}
+    if contents == "video":
+        return video
     return {
-        "history": sample.history_frames(height, width),
-        "future": future,
-        "cf_future": cf_future,
+        **video,
         "cf_trajectory": cf_trajectory.astype(np.float32),
         "expert": expert,
         "ego": sample.ego_status.to_vector().astype(np.float32),
@@ -208,7 +220,7 @@ def build_frame_cache(
     contents: str = "full",
 ) -> FrameCache:
     """Build (or finish building) the cache of ``split[0:count]`` of ``data`` and open it (a real split:
-    at most all its samples). Idempotent. ``contents``: "full", or "history" (see the module)."""
+    at most all its samples). Idempotent. ``contents``: "full", "history" or "video" (see the module)."""
     if contents not in CONTENTS:
         raise ValueError(f"contents must be one of {list(CONTENTS)}, got {contents!r}")
     anchors = np.asarray(anchors, dtype=np.float32)

@@ -6,9 +6,12 @@ offset, each PDM-scored against the true scene. Seven are kept per row: the top-
 lowest-PDMS and 3 drawn at random from the rest (``sampling="paper"``); or, as an ablation, the
 served top-5 that the rewarder chooses among at inference and the 2 lowest-PDMS of the rest
 (``sampling="served"``). Targets: true PDMS (the Bradley-Terry oracle,
-L_reward) and, for L_align, the frozen TA-DiT's one-step future latents for each candidate
-(time-averaged; all candidates of a row share one noise draw, as ``forward_wm`` in the authors'
-``navsim/agents/worlddrive/worlddrive_agent.py``). Both are computed
+L_reward) and, for L_align, the frozen simulating TA-DiT's one-step future latents for each
+candidate (time-averaged; all candidates of a row share one noise draw, as ``forward_wm`` in the
+authors' ``navsim/agents/worlddrive/worlddrive_agent.py``), from
+:meth:`model.worlddrive.WorldDrive.world_model_targets_from_latents`, the function inference's
+``world_model_targets`` runs too: with ``simulation_world_model`` the simulation model's own
+adapter, trajectory encoder and TA-DiT at the world-model size, else the one world model's. Both are computed
 once (:func:`prepare_candidates`, cached as ``.npy``) since everything upstream is frozen.
 The rewarder's candidate-token standardisation is fitted on these candidates first. Loss = L_reward
 + ``align_weight`` x L_align (weights 1 and 1 in the authors' code); with
@@ -137,9 +140,10 @@ def prepare_candidates(
             ego = torch.from_numpy(np.stack([frames.ego[i] for i in rows])).to(model.device)
             adapted = model.adapter(history.to(model.device))
             top = select_top_k(model.planner(adapted, ego), model.anchors, POOL_SIZE)
-            if planner_latents is not latents:  # the TA-DiT reads the world-model size
+            # The simulating TA-DiT reads the world-model size.
+            world = history
+            if planner_latents is not latents:
                 world = torch.from_numpy(np.stack([latents.history[i] for i in rows]))
-                adapted = model.adapter(world.to(model.device))
             trajectories = top.trajectories.cpu().numpy()
             jobs = [(int(i), trajectories[j]) for j, i in enumerate(rows)]
             pool_pdms = (
@@ -156,8 +160,8 @@ def prepare_candidates(
             gather = pick[..., None, None].expand(-1, -1, NUM_POSES, 3)
             anchors = torch.gather(top.anchors, 1, gather)
             offsets = torch.gather(top.offsets, 1, gather)
-            targets = world_model_targets(
-                model, adapted, anchors + offsets, [seed * 100_003 + int(i) for i in rows]
+            targets = model.world_model_targets_from_latents(
+                world, anchors + offsets, [seed * 100_003 + int(i) for i in rows]
             )
             result["anchors"][rows] = anchors.cpu().numpy()
             result["offsets"][rows] = offsets.cpu().numpy()
@@ -174,22 +178,6 @@ def prepare_candidates(
     meta = {"count": count, "seed": seed, "sampling": sampling, "frames": frames.root.name}
     meta_path.write_text(json.dumps(meta))
     return out
-
-
-def world_model_targets(
-    model: WorldDrive, adapted: torch.Tensor, candidates: torch.Tensor, seeds: list[int]
-) -> torch.Tensor:
-    """The frozen TA-DiT's one-step future latents per candidate, averaged over the 3 future frames.
-
-    adapted (B, 2, 16, h, w); candidates (B, K, 8, 3) -> (B, K, 16, h, w); row b's candidates share
-    the noise of ``seeds[b]`` (as ``WorldDrive.world_model_targets``, from cached latents).
-    """
-    batch, num_candidates = candidates.shape[:2]
-    repeated = adapted.repeat_interleave(num_candidates, dim=0)
-    tokens = model.trajectory_tokens(candidates.reshape(batch * num_candidates, NUM_POSES, 3))
-    row_seeds = [s for s in seeds for _ in range(num_candidates)]
-    future = model.world_model.generate(repeated, tokens, steps=1, seed=row_seeds)
-    return future.mean(dim=1).reshape(batch, num_candidates, *future.shape[2:]).float()
 
 
 class RewarderObjective(Objective):

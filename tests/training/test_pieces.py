@@ -60,3 +60,38 @@ def test_cli_registers_the_train_commands(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "vae", "--out", "o", "--run-dir", "r", "--crop", "bad"])
     assert "HxW" in capsys.readouterr().err
+
+
+def test_the_world_model_objective_trains_the_parts_it_is_given():
+    from model.training.world_model_phase import WorldModelObjective, init_representation
+    from model.worlddrive import WorldDrive
+
+    model = WorldDrive.from_preset("paper-mini", seed=0)
+    assert model.simulation is not None
+
+    class Latents:  # the objective reads only the row count up front
+        future_count = 0
+
+    objective = WorldModelObjective(model, Latents(), None, parts="simulation")  # type: ignore[arg-type]
+    assert objective.state_prefix == "simulation."
+    assert objective.world_model is model.simulation.world_model
+    assert objective.adapter is model.simulation.adapter
+    model_state = model.state_dict()
+    for name, value in objective.state_dict().items():
+        assert torch.equal(model_state["simulation." + name], value), name
+    with pytest.raises(ValueError, match="parts"):
+        WorldModelObjective(model, Latents(), None, parts="planner")  # type: ignore[arg-type]
+    # The representation model starts as a copy of the simulation model (same shapes, both sizes).
+    assert not torch.equal(
+        model.world_model.transformer.proj_out.weight,
+        model.simulation.world_model.transformer.proj_out.weight,
+    )
+    init_representation(model)
+    for part in ("adapter", "trajectory_encoder", "world_model"):
+        mine, theirs = getattr(model, part).state_dict(), getattr(model.simulation, part).state_dict()
+        assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine), part
+    cpu = WorldDrive.from_preset("cpu", seed=0)
+    with pytest.raises(ValueError, match="simulation_world_model"):
+        init_representation(cpu)
+    with pytest.raises(ValueError, match="simulation_world_model"):
+        WorldModelObjective(cpu, Latents(), None, parts="simulation")  # type: ignore[arg-type]

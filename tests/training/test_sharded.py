@@ -49,14 +49,24 @@ def test_two_gloo_replicas_shard_the_dit_train_it_and_resume(paper_mini, tmp_pat
     assert sum(held) == trainable and max(held) < trainable  # each replica holds a shard
     checksums = summary["replica_checksums"]
     assert checksums[0] == checksums[1]  # the gathered weights agree
+    # Then the representation model (from the simulation one), sharded the same way.
+    representation = summary["representation"]
+    assert representation["sharding"] == "fsdp" and representation["reached"] == 2
+    assert sum(representation["replica_parameters"]) == trainable
+    assert representation["replica_checksums"][0] == representation["replica_checksums"][1]
     trained = WorldDrive.from_pretrained(tmp_path / "straight")
-    before, after = fresh.world_model.state_dict(), trained.world_model.state_dict()
-    assert any(not torch.equal(before[k], after[k]) for k in before), "the sharded DiT did not move"
+    assert trained.simulation is not None and fresh.simulation is not None
+    for dit, start in (
+        (trained.world_model, fresh.world_model),
+        (trained.simulation.world_model, fresh.simulation.world_model),
+    ):
+        before, after = start.state_dict(), dit.state_dict()
+        assert any(not torch.equal(before[k], after[k]) for k in before), "a sharded DiT did not move"
     # The planner inherited the trained encoders (from the gathered weights).
     torch.testing.assert_close(trained.planner.wm_proj.weight, trained.world_model.patch_proj.weight)
 
     first = _world_model_run(paper_mini, tmp_path / "resumed", tmp_path / "run_resumed", "--stop-after", "1")
-    assert first["reached"] == 1
+    assert first["reached"] == 1 and "skipped" in first["representation"]
     second = _world_model_run(paper_mini, tmp_path / "resumed", tmp_path / "run_resumed")
     assert second["resumed_from"] == 1
     resumed = WorldDrive.from_pretrained(tmp_path / "resumed").state_dict()
