@@ -278,32 +278,17 @@ def paper_mini_config() -> WorldDriveConfig:
     rewarder's M = 4 x 8 future queries), an 8-layer planner decoder and 4-layer rewarder decoders, a
     4-block VAE, K = 5, 256 anchors. Widths are the smallest that keep every stage.
     """
-    return dataclasses.replace(
-        paper_config(),
+    return _paper_at_test_widths(
         preset="paper-mini",
-        planner_image_size=(64, 128),
-        world_model_image_size=(32, 64),
         vae_block_out_channels=(4, 8, 8, 8),
-        vae_layers_per_block=1,
-        vae_norm_num_groups=4,
         vae_scaling_factor=1.0,
         adapter_hidden=16,
         num_anchors=256,
         topk=5,
-        trajectory_hidden=64,
-        trajectory_dim=32,
-        dit_layers=2,
-        dit_heads=2,
-        dit_head_dim=16,
-        dit_time_embed_dim=32,
-        planner_dim=32,
         planner_decoder=DecoderConfig(layers=8, heads=2, ffn=64, dropout=0.3),
         scene_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.3),
         trajectory_decoder=DecoderConfig(layers=4, heads=2, ffn=64, dropout=0.0),
-        imitation_head_hidden=4,
-        offset_head_hidden=8,
         sim_head_hidden=8,
-        reward_head_hidden=8,
         default_simulation_steps=4,
         max_plan_batch=4,
     )
@@ -313,15 +298,26 @@ def paper_tiny_config() -> WorldDriveConfig:
     """The paper's topology and every authors'-parity switch at test widths: the shapes at which
     ``tools/parity/make_authors_fixtures.py`` runs the authors' code (the widths their code derives
     from d follow it: head hiddens d/8 and d/4, trajectory hidden 2d, rewarder FFN 2d)."""
-    return dataclasses.replace(
-        paper_config(),
+    return _paper_at_test_widths(
         preset="paper-tiny",
+        vae_block_out_channels=(4, 4, 8, 8),
+        num_anchors=16,
+        planner_decoder=DecoderConfig(layers=2, heads=4, ffn=64, dropout=0.3),
+        scene_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.3),
+        trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.0),
+        default_simulation_steps=2,
+    )
+
+
+def _paper_at_test_widths(**changes) -> WorldDriveConfig:
+    """``paper`` with every parity switch at the widths both test presets share (64x128 planner and
+    32x64 world-model images, a one-layer-per-block VAE, 2-block 2-head DiTs, d = 32), then
+    ``changes``."""
+    shared = dict(
         planner_image_size=(64, 128),
         world_model_image_size=(32, 64),
-        vae_block_out_channels=(4, 4, 8, 8),
         vae_layers_per_block=1,
         vae_norm_num_groups=4,
-        num_anchors=16,
         trajectory_hidden=64,
         trajectory_dim=32,
         dit_layers=2,
@@ -329,14 +325,11 @@ def paper_tiny_config() -> WorldDriveConfig:
         dit_head_dim=16,
         dit_time_embed_dim=32,
         planner_dim=32,
-        planner_decoder=DecoderConfig(layers=2, heads=4, ffn=64, dropout=0.3),
-        scene_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.3),
-        trajectory_decoder=DecoderConfig(layers=4, heads=8, ffn=64, dropout=0.0),
         imitation_head_hidden=4,
         offset_head_hidden=8,
         reward_head_hidden=8,
-        default_simulation_steps=2,
     )
+    return dataclasses.replace(paper_config(), **{**shared, **changes})
 
 
 def get_config(preset: str) -> WorldDriveConfig:
